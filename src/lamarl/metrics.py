@@ -1,0 +1,63 @@
+"""Evaluation metrics of the paper (batched, on the simulator's device).
+
+* ``coverage_rate`` (M1) = n_occupied / n_cell, a cell occupied when a robot is within ``r_avoid``.
+* ``voronoi_uniformity`` (M2) = sum_i (n_v,i - mean n_v)^2 / n_robot, with n_v,i the number of cells
+  whose nearest robot is i (the cells of robot i's Voronoi region). Lower is more uniform.
+* ``voronoi_uniformity_normalized``: the authors' evaluation wrapper min-max normalises before the
+  variance (official_spec §D.6, "(var - min)/(max - min)"). We read that as the variance of the
+  counts rescaled to [0, 1] by their min and max over the swarm (0 when all counts are equal); this is
+  the scale of the paper's Table I (M2 ~ 0.1).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def _check(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> None:
+    if pos.ndim != 3 or pos.shape[-1] != 2:
+        raise ValueError(f"pos has shape {tuple(pos.shape)}, expected [n_envs, n_robots, 2]")
+    if cells.ndim != 3 or cells.shape[0] != pos.shape[0] or cells.shape[-1] != 2:
+        raise ValueError(f"cells has shape {tuple(cells.shape)}, expected [{pos.shape[0]}, n_cell, 2]")
+    if cell_valid.shape != cells.shape[:2]:
+        raise ValueError(f"cell_valid has shape {tuple(cell_valid.shape)}, expected {tuple(cells.shape[:2])}")
+
+
+def coverage_rate(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor, r_avoid: float) -> torch.Tensor:
+    """M1 per env ``[E]``: fraction of (valid) cells with a robot closer than ``r_avoid``.
+
+    pos [E, N, 2], cells [E, C, 2] (padded), cell_valid [E, C] bool.
+    """
+    _check(pos, cells, cell_valid)
+    occupied = (torch.cdist(cells, pos) < r_avoid).any(-1) & cell_valid
+    return occupied.sum(-1) / cell_valid.sum(-1).clamp_min(1)
+
+
+def voronoi_counts(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
+    """``[E, N]`` number of cells whose nearest robot is robot i (ties: lowest robot index)."""
+    _check(pos, cells, cell_valid)
+    owner = torch.cdist(cells, pos).argmin(-1)  # [E, C]
+    counts = torch.zeros(pos.shape[:2], dtype=torch.float32, device=pos.device)
+    return counts.scatter_add_(1, owner, cell_valid.to(torch.float32))
+
+
+def voronoi_uniformity(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
+    """M2 per env ``[E]``: population variance of the Voronoi cell counts (the paper's definition)."""
+    counts = voronoi_counts(pos, cells, cell_valid)
+    return counts.var(-1, unbiased=False)
+
+
+def voronoi_uniformity_normalized(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
+    """Authors' variant per env ``[E]``: variance of the counts min-max scaled to [0, 1]."""
+    counts = voronoi_counts(pos, cells, cell_valid)
+    lo = counts.min(-1, keepdim=True).values
+    span = counts.max(-1, keepdim=True).values - lo
+    scaled = torch.where(span > 0, (counts - lo) / span.clamp_min(1e-12), torch.zeros_like(counts))
+    return scaled.var(-1, unbiased=False)
+
+
+def collision_pairs(pos: torch.Tensor, r_avoid: float) -> torch.Tensor:
+    """``[E]`` number of robot pairs closer than ``2 r_avoid``."""
+    d = torch.cdist(pos, pos)
+    close = torch.triu(d < 2.0 * r_avoid, diagonal=1)
+    return close.sum((1, 2))

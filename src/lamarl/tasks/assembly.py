@@ -1,0 +1,397 @@
+"""The swarm shape-assembly task (the paper's benchmark) on top of :mod:`lamarl.sim`.
+
+Description:
+    ``n_robots`` disk robots must spread uniformly over a target shape discretised into cells, with local
+    sensing only. Many environments run at once as one batch; every tensor is ``[n_envs, n_robots, ...]``.
+
+Radius convention (the paper's): ``r_avoid`` is a radius. Two robots collide when closer than
+``2 * r_avoid``; a cell is occupied when a robot is within ``r_avoid`` of its centre. The authors' code
+calls the collision *distance* ``r_avoid`` (0.26) and occupies cells within ``r_avoid / 2``: their
+``r_avoid`` is twice ours (official_spec §F). ``r_sense`` means the same in both.
+
+Action Space:
+    ``[n_envs, n_robots, 2]`` active force in ``[-1, 1]^2`` newtons (clipped by the task).
+
+Observation Space (``obs_layout="paper"``, 6 + 4 n_hn + 2 n_hc = 190 numbers):
+    own position and velocity (4, absolute); for the ``n_hn`` nearest neighbours within ``r_sense``, their
+    position and velocity relative to the robot (4 each, nearest first); the target cell relative to the
+    robot (2: the nearest cell when outside the shape, zero inside); the positions relative to the robot of
+    up to ``n_hc`` *unoccupied* cells within ``r_sense`` (2 each, a seeded random subset when more);
+    missing entries are zero.
+    ``obs_layout="official"`` (192) follows the authors' code (official_spec §D.1): it adds the target's
+    relative velocity (``-v`` outside, 0 inside) after the target position, lists every sensed cell while
+    the robot is outside the shape (unoccupied cells only once inside), and picks ``n_hc`` cells at evenly
+    spaced ranks of the cell-index order instead of at random.
+
+Rewards:
+    The task has no reward of its own: ``reward_fn(task) -> [n_envs, n_robots]`` (a function bundle, a
+    reward model) is evaluated on the state after each step. Without one the reward is zero.
+
+Starting State (``reset``):
+    a random shape of ``shapes`` per environment, rotated by U(-pi, pi) and shifted by up to
+    ``offset_range`` (less when the shape would leave the arena); robots uniform over the arena or in a
+    2 m square around a random point (each with probability 1/2, ``init_mode="mixed"``), velocities
+    U(-init_speed, init_speed) per component (official_spec §D.6).
+
+Episode End:
+    never terminated; truncated after ``max_steps`` steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from lamarl.errors import ConfigError
+from lamarl.shapes import LETTERS, Region, Scaling, get_shape
+from lamarl.sim.physics import PhysicsConfig, integrate
+
+ObsLayout = Literal["paper", "official"]
+InitMode = Literal["mixed", "arena", "cluster"]
+EnvIndex = torch.Tensor | list[int] | None
+
+
+class AssemblyConfig(BaseModel):
+    """Configuration of the shape-assembly task; defaults are the paper's."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    n_robots: int = Field(30, ge=1, description="swarm size n_robot")
+    r_avoid: float = Field(0.1, gt=0, description="collision radius r_avoid (m), paper convention")
+    r_sense: float = Field(0.4, gt=0, description="sensing radius r_sense (m)")
+    n_hn: int = Field(6, ge=0, description="neighbours in the observation n_hn")
+    n_hc: int = Field(80, ge=0, description="cells in the observation n_hc")
+    obs_layout: ObsLayout = "paper"
+    shapes: tuple[str, ...] = Field(LETTERS, min_length=1, description="target shapes (names or image paths)")
+    scaling: Scaling = "area"
+    area: float = Field(1.6, gt=0, description="shape cell area (m^2) when scaling='area'")
+    height: float = Field(2.2, gt=0, description="shape height (m) when scaling='height'")
+    cell_size: float = Field(0.056, gt=0, description="approximate cell side l_cell (m)")
+    randomize_pose: bool = Field(True, description="random rotation and offset at reset")
+    offset_range: float = Field(1.4, ge=0, description="max shape-centre offset per axis (m)")
+    init_mode: InitMode = "mixed"
+    init_speed: float = Field(0.5, ge=0, description="initial velocity U(-s, s) per component (m/s)")
+    max_steps: int | None = Field(200, ge=1, description="truncate after this many steps (None: never)")
+    switch_every: int | None = Field(None, ge=1, description="sequential mode: next shape every K steps")
+    check_feasible: bool = Field(True, description="refuse shapes violating 4 n r^2 <= n_cell l_cell^2")
+    physics: PhysicsConfig = PhysicsConfig()
+
+    @field_validator("shapes", mode="before")
+    @classmethod
+    def _tuple(cls, v):
+        return (v,) if isinstance(v, str) else tuple(v)
+
+    @property
+    def obs_dim(self) -> int:
+        extra = 2 if self.obs_layout == "official" else 0
+        return 6 + 4 * self.n_hn + 2 * self.n_hc + extra
+
+
+@dataclass
+class Perception:
+    """What each robot senses in the current state (computed once per step, shared by obs, APIs, rewards).
+
+    Shapes: E = n_envs, N = n_robots, K = n_hn, M = n_hc, C = max cells per shape.
+    """
+
+    neighbor_ids: torch.Tensor  # [E, N, K] long, nearest first, -1 padded
+    neighbor_mask: torch.Tensor  # [E, N, K] bool
+    pair_dist: torch.Tensor  # [E, N, N] robot-robot distances (inf on the diagonal)
+    target_cell: torch.Tensor  # [E, N, 2] world position of the nearest cell
+    in_region: torch.Tensor  # [E, N] bool, nearest cell within half a cell diagonal
+    occupied: torch.Tensor  # [E, C] bool, some robot within r_avoid of the cell
+    cell_ids: torch.Tensor  # [E, N, M] long, sensed (unoccupied) cells listed in the observation, -1 pad
+    cell_mask: torch.Tensor  # [E, N, M] bool
+    cell_pos: torch.Tensor  # [E, N, M, 2] world positions of the listed cells (0 where padded)
+    collisions: torch.Tensor  # [E, N] bool, another robot closer than 2 r_avoid
+    n_collision_pairs: torch.Tensor  # [E] long, robot pairs closer than 2 r_avoid
+
+
+def _as_index(env_index: EnvIndex, n_envs: int, device: torch.device) -> torch.Tensor:
+    """None -> all envs; a bool mask or a list/tensor of indices -> long index tensor."""
+    if env_index is None:
+        return torch.arange(n_envs, device=device)
+    idx = torch.as_tensor(env_index, device=device)
+    if idx.dtype == torch.bool:
+        if idx.shape != (n_envs,):
+            raise ConfigError(f"env mask has shape {tuple(idx.shape)}, expected ({n_envs},)")
+        return idx.nonzero().flatten()
+    idx = idx.long().flatten()
+    if idx.numel() and (idx.min() < 0 or idx.max() >= n_envs):
+        raise ConfigError(f"env index out of range 0..{n_envs - 1}: {idx.tolist()}")
+    return idx
+
+
+class AssemblyTask:
+    """Batched shape assembly: ``reset(seed=..., env_index=...)`` and ``step(action)``.
+
+    One ``torch.Generator`` (on the task's device) drives every random draw; ``reset(seed=s)`` reseeds it.
+    """
+
+    def __init__(
+        self,
+        config: AssemblyConfig | None = None,
+        n_envs: int = 1,
+        device: str | torch.device = "cpu",
+        reward_fn: Callable[["AssemblyTask"], torch.Tensor] | None = None,
+    ) -> None:
+        self.config = config or AssemblyConfig()
+        if n_envs < 1:
+            raise ConfigError(f"n_envs must be >= 1, got {n_envs}")
+        self.n_envs = n_envs
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device 'cuda' requested but CUDA is not available")
+        self.reward_fn = reward_fn
+        cfg = self.config
+        self.regions: list[Region] = [
+            get_shape(s, scaling=cfg.scaling, area=cfg.area, height=cfg.height, cell_size=cfg.cell_size)
+            for s in cfg.shapes
+        ]
+        if cfg.check_feasible:
+            for region in self.regions:
+                region.check_feasible(cfg.n_robots, cfg.r_avoid)
+        c_max = max(r.n_cell for r in self.regions)
+        n_shapes = len(self.regions)
+        self._bank_cells = torch.zeros(n_shapes, c_max, 2, dtype=torch.float32)
+        self._bank_mask = torch.zeros(n_shapes, c_max, dtype=torch.bool)
+        for s, region in enumerate(self.regions):
+            self._bank_cells[s, : region.n_cell] = torch.as_tensor(region.cells, dtype=torch.float32)
+            self._bank_mask[s, : region.n_cell] = True
+        self._bank_cells = self._bank_cells.to(self.device)
+        self._bank_mask = self._bank_mask.to(self.device)
+        self._bank_l_cell = torch.tensor([r.l_cell for r in self.regions], device=self.device)
+        half = cfg.physics.arena_half
+        self._bank_offset = torch.tensor(
+            [max(0.0, min(cfg.offset_range, half - r.radius - 0.05)) for r in self.regions], device=self.device
+        )
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(0)
+        E, N = n_envs, cfg.n_robots
+        f32 = dict(dtype=torch.float32, device=self.device)
+        self.pos = torch.zeros(E, N, 2, **f32)
+        self.vel = torch.zeros(E, N, 2, **f32)
+        self.shape_index = torch.zeros(E, dtype=torch.long, device=self.device)
+        self.rotation = torch.zeros(E, **f32)
+        self.offset = torch.zeros(E, 2, **f32)
+        self.elapsed = torch.zeros(E, dtype=torch.long, device=self.device)
+        self.cells = torch.zeros(E, c_max, 2, **f32)
+        self.cell_valid = torch.zeros(E, c_max, dtype=torch.bool, device=self.device)
+        self.l_cell = torch.zeros(E, **f32)
+        self.perception: Perception | None = None
+
+    # ------------------------------------------------------------------ randomness helpers
+    def _uniform(self, shape: tuple[int, ...], low: float | torch.Tensor, high: float | torch.Tensor) -> torch.Tensor:
+        u = torch.rand(shape, generator=self.generator, device=self.device)
+        return low + (high - low) * u
+
+    # ------------------------------------------------------------------ target placement
+    def set_target(
+        self,
+        shape_index: int | torch.Tensor,
+        rotation: float | torch.Tensor = 0.0,
+        offset: tuple[float, float] | torch.Tensor = (0.0, 0.0),
+        env_index: EnvIndex = None,
+    ) -> None:
+        """Place shape ``shapes[shape_index]`` with the given pose (radians, metres) in some envs."""
+        idx = _as_index(env_index, self.n_envs, self.device)
+        n = idx.numel()
+        s = torch.as_tensor(shape_index, device=self.device).long().expand(n)
+        if s.numel() and (s.min() < 0 or s.max() >= len(self.regions)):
+            raise ConfigError(f"shape index out of range 0..{len(self.regions) - 1}")
+        rot = torch.as_tensor(rotation, dtype=torch.float32, device=self.device).expand(n)
+        off = torch.as_tensor(offset, dtype=torch.float32, device=self.device).expand(n, 2)
+        self.shape_index[idx] = s
+        self.rotation[idx] = rot
+        self.offset[idx] = off
+        c, si = torch.cos(rot), torch.sin(rot)
+        local = self._bank_cells[s]  # [n, C, 2]
+        x, y = local[..., 0], local[..., 1]
+        world = torch.stack([c[:, None] * x - si[:, None] * y, si[:, None] * x + c[:, None] * y], -1)
+        self.cells[idx] = world + off[:, None, :]
+        self.cell_valid[idx] = self._bank_mask[s]
+        self.l_cell[idx] = self._bank_l_cell[s]
+
+    # ------------------------------------------------------------------ reset / step
+    def reset(self, *, seed: int | None = None, env_index: EnvIndex = None) -> tuple[torch.Tensor, dict]:
+        """Randomise shape, pose, positions and velocities of all envs (or those in ``env_index``)."""
+        if seed is not None:
+            self.generator.manual_seed(int(seed))
+        cfg = self.config
+        idx = _as_index(env_index, self.n_envs, self.device)
+        n, N = idx.numel(), cfg.n_robots
+        half = cfg.physics.arena_half
+        s = torch.randint(len(self.regions), (n,), generator=self.generator, device=self.device)
+        if cfg.randomize_pose:
+            rot = self._uniform((n,), -math.pi, math.pi)
+            reach = self._bank_offset[s][:, None]
+            off = self._uniform((n, 2), -reach, reach)
+        else:
+            rot = torch.zeros(n, device=self.device)
+            off = torch.zeros(n, 2, device=self.device)
+        self.set_target(s, rot, off, idx)
+        inner = half - cfg.physics.body_radius
+        arena = self._uniform((n, N, 2), -inner, inner)
+        centre = self._uniform((n, 1, 2), -min(1.4, half - 1.0), min(1.4, half - 1.0))
+        cluster = (centre + self._uniform((n, N, 2), -1.0, 1.0)).clamp(-inner, inner)
+        if cfg.init_mode == "arena":
+            use_arena = torch.ones(n, 1, 1, dtype=torch.bool, device=self.device)
+        elif cfg.init_mode == "cluster":
+            use_arena = torch.zeros(n, 1, 1, dtype=torch.bool, device=self.device)
+        else:
+            use_arena = self._uniform((n, 1, 1), 0.0, 1.0) < 0.5
+        self.pos[idx] = torch.where(use_arena, arena, cluster)
+        self.vel[idx] = self._uniform((n, N, 2), -cfg.init_speed, cfg.init_speed)
+        self.elapsed[idx] = 0
+        self.perception = self.perceive()
+        return self.observation(), self._info()
+
+    def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        """Apply active forces ``action`` [E, N, 2]; returns (obs, reward, terminated, truncated, info)."""
+        expected = (self.n_envs, self.config.n_robots, 2)
+        if tuple(action.shape) != expected:
+            raise ConfigError(f"action has shape {tuple(action.shape)}, expected {expected}")
+        action = action.to(device=self.device, dtype=torch.float32)
+        if not torch.isfinite(action).all():
+            bad = (~torch.isfinite(action)).any(-1).nonzero()[0].tolist()
+            raise ConfigError(f"action contains NaN/inf (first at env {bad[0]}, robot {bad[1]})")
+        action = action.clamp(-1.0, 1.0)
+        k = self.config.switch_every
+        if k is not None:  # sequential mode: the next shape becomes the target at the start of step k*K
+            switch = ((self.elapsed > 0) & (self.elapsed % k == 0)).nonzero().flatten()
+            if switch.numel():
+                nxt = (self.shape_index[switch] + 1) % len(self.regions)
+                self.set_target(nxt, self.rotation[switch], self.offset[switch], switch)
+        self.pos, self.vel = integrate(self.pos, self.vel, action, self.config.physics)
+        self.elapsed += 1
+        self.perception = self.perceive()
+        reward = (
+            self.reward_fn(self)
+            if self.reward_fn is not None
+            else torch.zeros(self.n_envs, self.config.n_robots, device=self.device)
+        )
+        terminated = torch.zeros(self.n_envs, dtype=torch.bool, device=self.device)
+        ms = self.config.max_steps
+        truncated = self.elapsed >= ms if ms is not None else torch.zeros_like(terminated)
+        return self.observation(), reward, terminated, truncated, self._info()
+
+    def _info(self) -> dict:
+        p = self.perception
+        return {
+            "in_region": p.in_region,
+            "collisions": p.collisions,
+            "n_collision_pairs": p.n_collision_pairs,
+            "neighbor_ids": p.neighbor_ids,
+            "target_cell": p.target_cell,
+            "unoccupied_cell_ids": p.cell_ids,
+            "occupied": p.occupied,
+        }
+
+    # ------------------------------------------------------------------ sensing
+    def perceive(self) -> Perception:
+        """Neighbours, target cell, occupancy and listed cells for the current state."""
+        cfg = self.config
+        pos, E, N = self.pos, self.n_envs, cfg.n_robots
+        pair = torch.cdist(pos, pos)
+        eye = torch.eye(N, dtype=torch.bool, device=self.device)
+        pair = pair.masked_fill(eye, math.inf)
+        k = min(cfg.n_hn, N - 1)
+        if k > 0:
+            near_d, near_id = torch.topk(pair, k, dim=-1, largest=False)
+            nmask = near_d < cfg.r_sense
+        else:
+            near_id = torch.zeros(E, N, 0, dtype=torch.long, device=self.device)
+            nmask = torch.zeros(E, N, 0, dtype=torch.bool, device=self.device)
+        if k < cfg.n_hn:  # fewer robots than n_hn
+            pad = cfg.n_hn - k
+            near_id = torch.cat([near_id, near_id.new_zeros(E, N, pad)], -1)
+            nmask = torch.cat([nmask, nmask.new_zeros(E, N, pad)], -1)
+        neighbor_ids = torch.where(nmask, near_id, torch.full_like(near_id, -1))
+        collide_pairs = pair < 2.0 * cfg.r_avoid
+        collisions = collide_pairs.any(-1)
+
+        d_cell = torch.cdist(pos, self.cells)  # [E, N, C]
+        d_cell = d_cell.masked_fill(~self.cell_valid[:, None, :], math.inf)
+        near_cd, near_c = d_cell.min(-1)
+        target_cell = torch.gather(self.cells, 1, near_c.unsqueeze(-1).expand(E, N, 2))
+        in_region = near_cd < (math.sqrt(2.0) / 2.0) * self.l_cell[:, None]
+        occupied = (d_cell < cfg.r_avoid).any(1)  # [E, C]
+        sensed = d_cell < cfg.r_sense
+        if cfg.obs_layout == "official":
+            listable = sensed & (~occupied[:, None, :] | ~in_region[:, :, None])
+            cell_ids, cell_mask = self._evenly_spaced(listable, cfg.n_hc)
+        else:
+            listable = sensed & ~occupied[:, None, :]
+            cell_ids, cell_mask = self._random_subset(listable, cfg.n_hc)
+        safe = cell_ids.clamp_min(0)
+        cell_pos = torch.gather(
+            self.cells.unsqueeze(1).expand(E, N, -1, 2), 2, safe.unsqueeze(-1).expand(E, N, cfg.n_hc, 2)
+        ) * cell_mask.unsqueeze(-1)
+        return Perception(
+            neighbor_ids=neighbor_ids,
+            neighbor_mask=nmask,
+            pair_dist=pair,
+            target_cell=target_cell,
+            in_region=in_region,
+            occupied=occupied,
+            cell_ids=cell_ids,
+            cell_mask=cell_mask,
+            cell_pos=cell_pos,
+            collisions=collisions,
+            n_collision_pairs=torch.triu(collide_pairs, diagonal=1).sum((1, 2)),
+        )
+
+    def _random_subset(self, valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Up to ``m`` valid cells per robot, a uniform random subset when more (one key per cell and step)."""
+        E, N, C = valid.shape
+        if m == 0:
+            return valid.new_zeros(E, N, 0, dtype=torch.long), valid.new_zeros(E, N, 0)
+        keys = torch.rand(E, 1, C, generator=self.generator, device=self.device)
+        score = torch.where(valid, keys, torch.full_like(keys, -1.0))
+        kk = min(m, C)
+        top, ids = torch.topk(score, kk, dim=-1)
+        mask = top >= 0
+        if kk < m:
+            ids = torch.cat([ids, ids.new_zeros(E, N, m - kk)], -1)
+            mask = torch.cat([mask, mask.new_zeros(E, N, m - kk)], -1)
+        return torch.where(mask, ids, torch.full_like(ids, -1)), mask
+
+    @staticmethod
+    def _evenly_spaced(valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The authors' pick: all valid cells in index order, or ranks round(k (n-1)/(m-1)) when n > m."""
+        E, N, C = valid.shape
+        if m == 0:
+            return valid.new_zeros(E, N, 0, dtype=torch.long), valid.new_zeros(E, N, 0)
+        count = valid.sum(-1, keepdim=True)  # [E, N, 1]
+        k = torch.arange(m, device=valid.device, dtype=torch.float32)
+        step = (count.float() - 1.0) / max(m - 1, 1)
+        ranks = torch.where(count > m, torch.round(k * step), k.expand(E, N, m))
+        mask = k.expand(E, N, m) < count
+        cum = valid.long().cumsum(-1).contiguous()
+        ids = torch.searchsorted(cum, (ranks.long() + 1).contiguous())
+        ids = ids.clamp_max(C - 1)
+        return torch.where(mask, ids, torch.full_like(ids, -1)), mask
+
+    # ------------------------------------------------------------------ observation
+    def observation(self) -> torch.Tensor:
+        """``[E, N, obs_dim]`` observation vectors for the current perception (see the class docstring)."""
+        cfg, p = self.config, self.perception
+        E, N = self.n_envs, cfg.n_robots
+        safe = p.neighbor_ids.clamp_min(0)
+        gather = lambda t: torch.gather(t.unsqueeze(1).expand(E, N, N, 2), 2, safe.unsqueeze(-1).expand(-1, -1, -1, 2))
+        nmask = p.neighbor_mask.unsqueeze(-1)
+        rel_p = (gather(self.pos) - self.pos.unsqueeze(2)) * nmask
+        rel_v = (gather(self.vel) - self.vel.unsqueeze(2)) * nmask
+        neighbours = torch.cat([rel_p, rel_v], -1).reshape(E, N, 4 * cfg.n_hn)
+        inside = p.in_region.unsqueeze(-1)
+        target_rel = torch.where(inside, torch.zeros_like(self.pos), p.target_cell - self.pos)
+        cells_rel = ((p.cell_pos - self.pos.unsqueeze(2)) * p.cell_mask.unsqueeze(-1)).reshape(E, N, 2 * cfg.n_hc)
+        parts = [self.pos, self.vel, neighbours, target_rel]
+        if cfg.obs_layout == "official":
+            parts.append(torch.where(inside, torch.zeros_like(self.vel), -self.vel))
+        parts.append(cells_rel)
+        return torch.cat(parts, -1)
