@@ -1,0 +1,52 @@
+"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, generate, demo, experiment.
+
+Every command has ``--help``; user errors print one line (``error: ...``) and exit with code 2;
+``--json`` prints exactly one JSON document on stdout (progress goes to stderr).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from lamarl.errors import LamarlError
+
+app = typer.Typer(
+    name="lamarl",
+    help="LAMARL: LLM-aided multi-agent RL for swarm shape assembly (reference implementation).",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _register_all() -> None:
+    from lamarl.cli import functions, shapes, simulate
+
+    shapes.register(app)
+    simulate.register(app)
+    functions.register(app)
+    for optional in ("train", "generate", "experiment"):
+        try:
+            module = __import__(f"lamarl.cli.{optional}", fromlist=["register"])
+        except ModuleNotFoundError as exc:
+            if exc.name != f"lamarl.cli.{optional}":
+                raise
+            continue
+        module.register(app)
+
+
+_register_all()
+
+
+def main() -> None:
+    """Console entry point: run the app, turning user errors into one line and exit code 2."""
+    try:
+        app()
+    except LamarlError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        raise SystemExit(130) from None

@@ -1,0 +1,90 @@
+"""Options and helpers shared by the commands (task options, run directories, JSON output, tables)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from datetime import datetime
+from pathlib import Path
+from typing import Optional
+
+import torch
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from lamarl.errors import ConfigError
+from lamarl.tasks.assembly import AssemblyConfig
+
+stderr = Console(stderr=True)
+
+RobotsOpt = typer.Option(30, "--robots", help="swarm size n_robot")
+RAvoidOpt = typer.Option(0.1, "--r-avoid", help="collision radius r_avoid (m; collision below 2 r_avoid)")
+RSenseOpt = typer.Option(0.4, "--r-sense", help="sensing radius r_sense (m)")
+ScalingOpt = typer.Option("area", "--scaling", help="shape scaling: 'area' (same area, default) or 'height' (authors)")
+SeedOpt = typer.Option(0, "--seed", help="random seed")
+JsonOpt = typer.Option(False, "--json", help="print one JSON document on stdout")
+DeviceOpt = typer.Option("cpu", "--device", help="cpu or cuda")
+
+
+def task_config(robots: int, r_avoid: float, r_sense: float, scaling: str, **extra) -> AssemblyConfig:
+    if scaling not in ("area", "height"):
+        raise ConfigError(f"--scaling must be 'area' or 'height', got {scaling!r}")
+    try:
+        return AssemblyConfig(n_robots=robots, r_avoid=r_avoid, r_sense=r_sense, scaling=scaling, **extra)
+    except ValueError as exc:  # pydantic validation error -> one line
+        first = exc.errors()[0] if hasattr(exc, "errors") else {"loc": ("?",), "msg": str(exc)}
+        raise ConfigError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+
+
+def set_threads(device: str) -> None:
+    """1 torch thread on CPU by default (the machine is shared; see the benchmarks)."""
+    if device == "cpu":
+        torch.set_num_threads(1)
+
+
+def run_dir(task: str, method: str, seed: int, out: Optional[Path], root: Path = Path("runs")) -> Path:
+    """``runs/<task>__<method>__<seed>__<time>/`` unless ``out`` names one."""
+    path = out or root / f"{task}__{method}__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def emit_json(doc: dict) -> None:
+    sys.stdout.write(json.dumps(doc, indent=2, default=float) + "\n")
+
+
+def results_table(title: str, results: list, show_reward: bool = False) -> Table:
+    """M1 / M2 as mean (std), collisions, like the paper's Table I."""
+    table = Table(title=title)
+    for col in ("shape", "M1 coverage", "M2 uniformity", "M2 normalised", "collisions"):
+        table.add_column(col, justify="right")
+    if show_reward:
+        table.add_column("mean reward", justify="right")
+    for r in results:
+        row = [
+            r.shape,
+            f"{r.m1_mean:.3f} ({r.m1_std:.3f})",
+            f"{r.m2_mean:.2f} ({r.m2_std:.2f})",
+            f"{r.m2n_mean:.3f} ({r.m2n_std:.3f})",
+            str(r.collisions),
+        ]
+        if show_reward:
+            row.append(f"{r.mean_reward:.3f}")
+        table.add_row(*row)
+    return table
+
+
+def markdown_table(results: list, show_reward: bool = False) -> str:
+    head = "| shape | M1 | M2 | M2 normalised | collisions |" + (" mean reward |" if show_reward else "")
+    sep = "|---|---|---|---|---|" + ("---|" if show_reward else "")
+    rows = [head, sep]
+    for r in results:
+        row = (
+            f"| {r.shape} | {r.m1_mean:.3f} ({r.m1_std:.3f}) | {r.m2_mean:.2f} ({r.m2_std:.2f}) | "
+            f"{r.m2n_mean:.3f} ({r.m2n_std:.3f}) | {r.collisions} |"
+        )
+        if show_reward:
+            row += f" {r.mean_reward:.3f} |"
+        rows.append(row)
+    return "\n".join(rows) + "\n"

@@ -1,0 +1,141 @@
+"""``lamarl simulate`` (any controller, shapes in sequence as in Fig. 5) and ``lamarl demo``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.console import Console
+
+from lamarl.cli.common import (
+    DeviceOpt, JsonOpt, RAvoidOpt, RobotsOpt, RSenseOpt, ScalingOpt, SeedOpt, emit_json, markdown_table,
+    results_table, run_dir, set_threads, stderr, task_config,
+)
+from lamarl.errors import ConfigError
+
+
+def run_sequence(
+    controller_name: str, shapes: list[str], config, *, steps: int, seed: int, envs: int, device: str,
+    functions: Optional[str] = None, record: bool = False,
+):
+    """Evaluate a controller on shapes in turn; returns (results, rollout, task, seconds)."""
+    from lamarl.controllers import make_controller
+    from lamarl.evaluate import evaluate_sequence
+
+    bundle = None
+    if functions is not None:
+        from lamarl.functions.bundle import load_bundle
+
+        bundle = load_bundle(functions)
+    elif controller_name == "prior":
+        raise ConfigError("--controller prior needs --functions BUNDLE (a bundled name or a directory)")
+    controller = make_controller(controller_name, bundle)
+    results, run, task = evaluate_sequence(
+        lambda task: controller, shapes, config, steps_per_shape=steps, seed=seed, n_envs=envs, device=device,
+        reward_fn=bundle.reward if bundle is not None else None, record=record,
+    )
+    return results, run, task
+
+
+def write_media(run, task, results, steps: int, *, png: Optional[Path], gif: Optional[Path], mp4: Optional[Path], title: str) -> list[str]:
+    """Trajectory panels and an animation of env 0."""
+    from lamarl.viz import animate, plot_trajectories
+
+    written = []
+    pos = run.positions[:, 0].cpu().numpy()
+    vel = run.velocities[:, 0].cpu().numpy()
+    regions = task.regions
+    segments = [
+        (k * steps, (k + 1) * steps, regions[k].cells, regions[k].l_cell, regions[k].name) for k in range(len(regions))
+    ]
+    r_avoid = task.config.r_avoid
+    if png:
+        written.append(str(plot_trajectories(pos, vel, segments, png, r_avoid, title=title)))
+    for video in (gif, mp4):
+        if video:
+            frames = [regions[min(t // steps, len(regions) - 1)] for t in range(pos.shape[0])]
+            written.append(str(animate(pos, [f.cells for f in frames], [f.l_cell for f in frames], video, r_avoid, title=title)))
+    return written
+
+
+def simulate(
+    controller: str = typer.Option("meanshift", "--controller", help="meanshift | rule | random | prior"),
+    shape: List[str] = typer.Option(["R"], "--shape", help="target shape; repeat for a sequence (Fig. 5)"),
+    robots: int = RobotsOpt,
+    r_avoid: float = RAvoidOpt,
+    r_sense: float = RSenseOpt,
+    scaling: str = ScalingOpt,
+    steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
+    seed: int = SeedOpt,
+    envs: int = typer.Option(1, "--envs", min=1, help="parallel environments (independent initial states)"),
+    functions: Optional[str] = typer.Option(None, "--functions", help="function bundle (name or dir): prior and reward"),
+    gif: Optional[Path] = typer.Option(None, "--gif", help="write an animation of env 0 (GIF)"),
+    mp4: Optional[Path] = typer.Option(None, "--mp4", help="write an animation of env 0 (MP4, needs imageio-ffmpeg)"),
+    png: Optional[Path] = typer.Option(None, "--png", help="write trajectory panels of env 0 (PNG)"),
+    obs_layout: str = typer.Option("paper", "--obs-layout", help="paper (190) or official (192)"),
+    device: str = DeviceOpt,
+    json_out: bool = JsonOpt,
+) -> None:
+    """Run a controller on one or more shapes in sequence and print M1 / M2 per shape."""
+    set_threads(device)
+    if gif and gif.suffix.lower() != ".gif":
+        raise ConfigError(f"--gif path must end in .gif, got {gif.name!r}")
+    if mp4 and mp4.suffix.lower() != ".mp4":
+        raise ConfigError(f"--mp4 path must end in .mp4, got {mp4.name!r}")
+    config = task_config(robots, r_avoid, r_sense, scaling, obs_layout=obs_layout)
+    results, run, task = run_sequence(
+        controller, list(shape), config, steps=steps, seed=seed, envs=envs, device=device, functions=functions,
+        record=bool(gif or mp4 or png),
+    )
+    media = write_media(run, task, results, steps, png=png, gif=gif, mp4=mp4, title=controller) if (gif or mp4 or png) else []
+    total_steps = steps * len(shape)
+    speed = robots * envs * total_steps / max(run.sim_seconds, 1e-9)
+    if json_out:
+        emit_json({
+            "controller": controller, "functions": functions, "robots": robots, "envs": envs,
+            "steps_per_shape": steps, "seed": seed, "results": [r.to_dict() for r in results],
+            "robot_steps_per_s": speed, "sim_seconds": run.sim_seconds, "media": media,
+        })
+        return
+    console = Console()
+    console.print(results_table(f"{controller} ({robots} robots, {steps} steps per shape, seed {seed})", results,
+                                show_reward=functions is not None))
+    console.print(f"speed: {speed:,.0f} robot-steps/s (simulation only)")
+    for m in media:
+        console.print(f"wrote {m}")
+
+
+def demo(
+    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__demo__<seed>__<time>)"),
+    seed: int = SeedOpt,
+    steps: int = typer.Option(200, "--steps", min=1, help="steps per shape"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift assembles a letter
+    sequence; writes trajectory PNG, GIF and a metrics table into a run directory."""
+    set_threads("cpu")
+    shapes = list("LAMARL")  # the swarm spells the project name
+    directory = run_dir("assembly", "demo", seed, out)
+    config = task_config(30, 0.1, 0.4, "area")
+    stderr.print(f"[demo] Mean-shift, 30 robots, shapes {' -> '.join(shapes)}, {steps} steps each")
+    results, run, task = run_sequence("meanshift", shapes, config, steps=steps, seed=seed, envs=1, device="cpu", record=True)
+    media = write_media(run, task, results, steps, png=directory / "meanshift_trajectories.png",
+                        gif=directory / "meanshift.gif", mp4=None, title="Mean-shift")
+    table_md = markdown_table(results)
+    command = f"lamarl demo --seed {seed} --steps {steps}"
+    (directory / "metrics.md").write_text(f"Produced by `{command}`\n\n## Mean-shift\n\n{table_md}")
+    doc = {"command": command, "run_dir": str(directory), "methods": {"meanshift": [r.to_dict() for r in results]}, "media": media}
+    (directory / "metrics.json").write_text(json.dumps(doc, indent=2))
+    if json_out:
+        emit_json(doc)
+        return
+    console = Console()
+    console.print(results_table("Mean-shift", results))
+    console.print(f"run directory: {directory}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("simulate")(simulate)
+    app.command("demo")(demo)

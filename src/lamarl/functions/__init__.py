@@ -1,0 +1,1 @@
+"""Generated functions: basic APIs, function bundles, the safe loader, bundled ``paper`` and ``mdr``."""

@@ -1,0 +1,150 @@
+"""Pictures and videos: trajectories coloured by speed (the paper's Fig. 5), GIF/MP4 animations, curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import EllipseCollection, LineCollection, PolyCollection  # noqa: E402
+
+from lamarl.errors import ConfigError  # noqa: E402
+
+
+def _draw_cells(ax, cells: np.ndarray, l_cell: float) -> None:
+    """Grey squares at the cell centres (axis-aligned: evaluation poses are unrotated)."""
+    h = l_cell / 2
+    corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    ax.add_collection(PolyCollection(cells[:, None, :] + corners, facecolors="#d9d9d9", edgecolors="white", linewidths=0.3))
+
+
+def _draw_disks(ax, centres: np.ndarray, radius: float, **style) -> None:
+    d = np.full(len(centres), 2 * radius)
+    ax.add_collection(EllipseCollection(d, d, np.zeros(len(centres)), units="xy", offsets=centres, offset_transform=ax.transData, **style))
+
+
+def render_region(region, path: str | Path, r_avoid: float | None = None, n_robots: int | None = None) -> Path:
+    """PNG of a discretised shape with its cell grid (``lamarl shapes render``)."""
+    fig, ax = plt.subplots(figsize=(4, 4), dpi=120)
+    _draw_cells(ax, region.cells, region.l_cell)
+    lim = region.radius + 0.1
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    title = f"{region.name}: {region.n_cell} cells, l_cell={region.l_cell:.3f} m, area={region.area:.2f} m²"
+    if r_avoid is not None and n_robots is not None:
+        title += f"\nmax robots at r_avoid={r_avoid:g}: {region.max_robots(r_avoid)}"
+    ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(
+    positions: np.ndarray,
+    velocities: np.ndarray,
+    segments: Sequence[tuple[int, int, np.ndarray, float, str]],
+    path: str | Path,
+    r_avoid: float,
+    arena_half: float = 2.4,
+    title: str = "",
+) -> Path:
+    """Fig. 5-style panels, one per target shape: trajectories coloured by speed, final disks.
+
+    positions, velocities: ``[T + 1, N, 2]`` of one env; segments: (start, end, cells, l_cell, name).
+    """
+    n = len(segments)
+    fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 3.4), dpi=110, squeeze=False)
+    speed = np.linalg.norm(velocities, axis=-1)
+    vmax = max(float(speed.max()), 1e-6)
+    for ax, (start, end, cells, l_cell, name) in zip(axes[0], segments):
+        _draw_cells(ax, cells, l_cell)
+        seg = positions[start : end + 1]  # [t, N, 2]
+        sp = speed[start : end + 1]
+        for i in range(seg.shape[1]):
+            pts = seg[:, i, :]
+            lines = np.stack([pts[:-1], pts[1:]], axis=1)
+            lc = LineCollection(lines, cmap="viridis", norm=plt.Normalize(0, vmax), linewidths=0.8)
+            lc.set_array(sp[1:, i])
+            ax.add_collection(lc)
+        _draw_disks(ax, seg[-1], r_avoid, facecolors="none", edgecolors="crimson", linewidths=0.7)
+        ax.set_xlim(-arena_half, arena_half)
+        ax.set_ylim(-arena_half, arena_half)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(name, fontsize=9)
+    sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(0, vmax))
+    fig.colorbar(sm, ax=axes[0].tolist(), shrink=0.8, label="speed (m/s)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def animate(
+    positions: np.ndarray,
+    cells_per_frame: Sequence[np.ndarray],
+    l_cell_per_frame: Sequence[float],
+    path: str | Path,
+    r_avoid: float,
+    arena_half: float = 2.4,
+    every: int = 5,
+    fps: int = 15,
+    title: str = "",
+) -> Path:
+    """GIF (imageio) or MP4 (needs imageio-ffmpeg) of one env; ``positions`` ``[T + 1, N, 2]``."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    if path.suffix.lower() not in (".gif", ".mp4"):
+        raise ConfigError(f"video path must end in .gif or .mp4, got {path.name!r}")
+    if path.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ConfigError("MP4 output needs imageio-ffmpeg: pip install 'lamarl[video]' (or use --gif)") from None
+    frames = []
+    fig, ax = plt.subplots(figsize=(4, 4), dpi=80)
+    for t in range(0, positions.shape[0], every):
+        ax.clear()
+        _draw_cells(ax, cells_per_frame[t], l_cell_per_frame[t])
+        _draw_disks(ax, positions[t], r_avoid, facecolors="tab:blue", alpha=0.8)
+        ax.set_xlim(-arena_half, arena_half)
+        ax.set_ylim(-arena_half, arena_half)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"{title} t={t}", fontsize=8)
+        fig.canvas.draw()
+        frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
+    plt.close(fig)
+    if path.suffix.lower() == ".gif":
+        imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+    else:
+        imageio.mimsave(path, frames, fps=fps)
+    return path
+
+
+def plot_curves(xs: Sequence[float], series: dict[str, Sequence[float]], path: str | Path, xlabel: str, ylabel: str) -> Path:
+    """Learning curves: one line per series."""
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
+    for name, ys in series.items():
+        ax.plot(xs[: len(ys)], ys, label=name)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

@@ -1,0 +1,162 @@
+"""A scripted OpenAI-compatible server on 127.0.0.1 for tests (stdlib only).
+
+``POST /v1/chat/completions`` answers from a script, one action per request, in order:
+
+* a string: a normal completion whose message content is the string;
+* :func:`status` (e.g. 429, 500, 401): an error reply in OpenAI's error format;
+* :func:`delay`: wait, then answer the wrapped action (a delay longer than the client's timeout is a timeout);
+* :func:`raw`: a 200 reply with a body that is not a completion.
+
+A ``responder(body) -> action`` serves requests once the script is used up (to route by prompt content).
+With neither, the server answers 500 "script exhausted". Every request body is kept in ``requests``.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Callable
+
+
+@dataclass
+class Status:
+    code: int
+    message: str = ""
+    headers: dict = field(default_factory=dict)
+
+
+@dataclass
+class Delay:
+    seconds: float
+    then: object
+
+
+@dataclass
+class Raw:
+    body: str
+    code: int = 200
+
+
+def status(code: int, message: str = "", retry_after: float | None = None) -> Status:
+    headers = {"retry-after": str(retry_after)} if retry_after is not None else {}
+    return Status(code, message or f"scripted status {code}", headers)
+
+
+def delay(seconds: float, then: object) -> Delay:
+    return Delay(seconds, then)
+
+
+def raw(body: str, code: int = 200) -> Raw:
+    return Raw(body, code)
+
+
+def completion(text: str, model: str, prompt_tokens: int = 100, completion_tokens: int | None = None) -> dict:
+    return {
+        "id": "chatcmpl-scripted",
+        "object": "chat.completion",
+        "created": int(time.time()),
+        "model": model,
+        "system_fingerprint": "fp_scripted",
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+        "usage": {
+            "prompt_tokens": prompt_tokens,
+            "completion_tokens": completion_tokens if completion_tokens is not None else max(1, len(text) // 4),
+            "total_tokens": prompt_tokens + (completion_tokens or max(1, len(text) // 4)),
+        },
+    }
+
+
+class ScriptedServer:
+    """Use as a context manager; ``url`` is the base URL to give the client (ends in ``/v1``)."""
+
+    def __init__(
+        self,
+        script: list | None = None,
+        responder: Callable[[dict], object] | None = None,
+        api_key: str | None = None,
+    ) -> None:
+        self.script = list(script or [])
+        self.responder = responder
+        self.api_key = api_key
+        self.requests: list[dict] = []
+        self.headers: list[dict] = []
+        self._lock = threading.Lock()
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args) -> None:  # keep test output clean
+                pass
+
+            def _send(self, code: int, body: str, headers: dict | None = None) -> None:
+                data = body.encode()
+                try:
+                    self.send_response(code)
+                    self.send_header("content-type", "application/json")
+                    self.send_header("content-length", str(len(data)))
+                    for k, v in (headers or {}).items():
+                        self.send_header(k, v)
+                    self.end_headers()
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):  # the client gave up (timeout test)
+                    pass
+
+            def do_GET(self) -> None:
+                if self.path.rstrip("/").endswith("/models"):
+                    self._send(200, json.dumps({"object": "list", "data": [{"id": "scripted", "object": "model"}]}))
+                else:
+                    self._send(404, json.dumps({"error": {"message": "not found"}}))
+
+            def do_POST(self) -> None:
+                length = int(self.headers.get("content-length", 0))
+                body = json.loads(self.rfile.read(length) or b"{}")
+                if not self.path.endswith("/chat/completions"):
+                    self._send(404, json.dumps({"error": {"message": f"no route {self.path}"}}))
+                    return
+                with server._lock:
+                    server.requests.append(body)
+                    server.headers.append(dict(self.headers))
+                    if server.api_key is not None and self.headers.get("authorization") != f"Bearer {server.api_key}":
+                        action = Status(401, "Incorrect API key provided")
+                    elif server.script:
+                        action = server.script.pop(0)
+                    elif server.responder is not None:
+                        action = server.responder
+                    else:
+                        action = Status(500, "script exhausted")
+                if callable(action):
+                    action = action(body)
+                while isinstance(action, Delay):
+                    time.sleep(action.seconds)
+                    action = action.then
+                if isinstance(action, Status):
+                    err = {"error": {"message": action.message, "type": "scripted", "code": action.code}}
+                    self._send(action.code, json.dumps(err), action.headers)
+                elif isinstance(action, Raw):
+                    self._send(action.code, action.body)
+                else:
+                    self._send(200, json.dumps(completion(str(action), body.get("model", "scripted"))))
+
+        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._httpd.daemon_threads = True
+        self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+
+    @property
+    def url(self) -> str:
+        host, port = self._httpd.server_address[:2]
+        return f"http://{host}:{port}/v1"
+
+    def __enter__(self) -> "ScriptedServer":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._httpd.shutdown()
+        self._httpd.server_close()
+
+    def user_messages(self, i: int) -> list[str]:
+        return [m["content"] for m in self.requests[i]["messages"] if m["role"] == "user"]
