@@ -1,0 +1,160 @@
+"""``lamarl train`` (MADDPG + prior, resumable) and ``lamarl eval`` (any policy or controller, Table I)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, emit_json, markdown_table, results_table, run_dir, set_threads, stderr
+from lamarl.errors import ConfigError
+
+
+def _progress_bar() -> Progress:
+    return Progress(
+        TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
+        TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
+        console=stderr, transient=False,
+    )
+
+
+def _run(trainer, json_out: bool) -> dict:
+    with _progress_bar() as bar:
+        job = bar.add_task("train", total=trainer.cfg.episodes, completed=trainer.episode, status="")
+
+        def progress(done: int, total: int, info: dict) -> None:
+            status = f"{info.get('steps_per_s', 0):,.0f} steps/s  reward {info.get('reward_mean', 0):.3f}"
+            if "mean/m1" in info:
+                status += f"  eval M1 {info['mean/m1']:.3f} M2 {info['mean/m2']:.1f}"
+            bar.update(job, completed=min(done, total), status=status)
+
+        trainer.progress = progress
+        summary = trainer.run()
+    if json_out:
+        emit_json(summary)
+    else:
+        Console().print(f"done: {summary['episodes_done']} episodes in {summary['wall_seconds']:.1f} s "
+                        f"({summary['seconds_per_episode']:.3f} s/episode); run directory {summary['run_dir']}")
+    return summary
+
+
+def train(
+    method: str = typer.Option("lamarl", "--method", help="lamarl (prior + bundle reward) | no-prior | mdr"),
+    functions: Optional[str] = typer.Option(None, "--functions", help="function bundle (default: paper; mdr for --method mdr)"),
+    preset: str = typer.Option("paper", "--preset", help="paper (values stated in the paper) | official (authors' code)"),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="training episodes (default 3000)"),
+    envs: int = typer.Option(8, "--envs", min=1, help="parallel environments"),
+    seed: int = SeedOpt,
+    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__<method>__<seed>__<time>)"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
+    eval_every: int = typer.Option(100, "--eval-every", min=1, help="evaluate every N episodes"),
+    checkpoint_every: int = typer.Option(50, "--checkpoint-every", min=1, help="checkpoint every N episodes"),
+    episode_length: int = typer.Option(200, "--episode-length", min=1),
+    batch_size: int = typer.Option(512, "--batch-size", min=1),
+    updates_per_episode: int = typer.Option(20, "--updates-per-episode", min=0),
+    device: str = DeviceOpt,
+    json_out: bool = JsonOpt,
+) -> None:
+    """Train a shared-parameter MADDPG policy for shape assembly; --resume continues a run."""
+    from lamarl.learn.train import METHODS, Trainer, TrainConfig, config_from_run
+
+    set_threads(device)
+    if resume is not None:
+        cfg = config_from_run(resume)
+        if episodes is not None:
+            cfg = cfg.model_copy(update={"episodes": episodes})
+        trainer = Trainer(cfg, resume)
+        trainer.load_checkpoint()
+        stderr.print(f"resuming {resume} at episode {trainer.episode}/{cfg.episodes}")
+        _run(trainer, json_out)
+        return
+    if method not in METHODS:
+        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if preset not in ("paper", "official"):
+        raise ConfigError(f"unknown preset {preset!r}; choose paper or official")
+    try:
+        cfg = TrainConfig(
+            method=method, functions=functions, preset=preset, episodes=episodes or 3000, envs=envs, seed=seed,
+            eval_every=eval_every, checkpoint_every=checkpoint_every, episode_length=episode_length,
+            batch_size=batch_size, updates_per_episode=updates_per_episode, device=device,
+        )
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        first = exc.errors()[0]
+        raise ConfigError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    directory = run_dir("assembly", method, seed, out)
+    trainer = Trainer(cfg, directory)
+    stderr.print(f"training {method} ({preset} preset, bundle {cfg.functions}) -> {directory}")
+    _run(trainer, json_out)
+
+
+def evaluate(
+    policy: Optional[str] = typer.Argument(None, help="run directory, policy file, or 'shipped'"),
+    controller: Optional[str] = typer.Option(None, "--controller", help="evaluate meanshift | rule | random | prior instead"),
+    functions: Optional[str] = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
+    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
+    steps: int = typer.Option(300, "--steps", min=1),
+    seed: int = SeedOpt,
+    envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
+    png: Optional[Path] = typer.Option(None, "--png", help="trajectory panels (first shapes, env 0)"),
+    gif: Optional[Path] = typer.Option(None, "--gif", help="animation of the first shape (env 0)"),
+    device: str = DeviceOpt,
+    json_out: bool = JsonOpt,
+) -> None:
+    """The paper's table for one method: each shape at a fixed pose for --steps steps, M1/M2 mean (std)."""
+    from lamarl.controllers import make_controller
+    from lamarl.evaluate import average_row, evaluate_shapes
+    from lamarl.learn.policy import ActorController, load_policy_file, resolve_policy
+    from lamarl.shapes import parse_shape_list
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    set_threads(device)
+    if (policy is None) == (controller is None):
+        raise ConfigError("give either a POLICY (run dir, file or 'shipped') or --controller, not both or neither")
+    bundle = None
+    if functions is not None:
+        from lamarl.functions.bundle import load_bundle
+
+        bundle = load_bundle(functions)
+    if policy is not None:
+        actor, header = load_policy_file(resolve_policy(policy))
+        task_cfg = AssemblyConfig.model_validate(header["task"]).model_copy(update={"max_steps": None})
+        ctrl = ActorController(actor)
+        name = f"policy {policy}"
+    else:
+        task_cfg = AssemblyConfig(max_steps=None)
+        ctrl = make_controller(controller, bundle)
+        name = controller
+    names = parse_shape_list(shapes)
+    with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=stderr) as bar:
+        job = bar.add_task("eval", total=len(names))
+        results, runs = evaluate_shapes(
+            lambda task: ctrl, names, task_cfg, steps=steps, seed=seed, n_envs=envs, device=device,
+            reward_fn=bundle.reward if bundle is not None else None, progress=lambda _: bar.advance(job),
+        )
+    rows = results + ([average_row(results)] if len(results) > 1 else [])
+    media = []
+    if png or gif:
+        from lamarl.evaluate import evaluate_sequence
+        from lamarl.cli.simulate import write_media
+
+        seq, run, task = evaluate_sequence(lambda task: ctrl, names[:6], task_cfg, steps_per_shape=steps, seed=seed,
+                                           device=device, record=True)
+        media = write_media(run, task, seq, steps, png=png, gif=gif, mp4=None, title=name)
+    if json_out:
+        emit_json({"method": name, "steps": steps, "seed": seed, "envs": envs, "results": [r.to_dict() for r in rows],
+                   "media": media})
+        return
+    Console().print(results_table(f"{name}: {steps} steps, seed {seed}", rows, show_reward=bundle is not None))
+    for m in media:
+        Console().print(f"wrote {m}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+    app.command("eval")(evaluate)

@@ -1,0 +1,88 @@
+"""Trained policies on disk: actor weights + the task settings they were trained with.
+
+A policy file is a torch state dict (loaded with ``weights_only=True``, so a malicious file cannot run
+code) plus a JSON header. ``lamarl eval shipped`` uses the policy trained for this package.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+
+from lamarl.errors import LamarlError
+from lamarl.learn.networks import Actor
+
+SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "policies" / "lamarl_paper.pt"
+
+
+class PolicyError(LamarlError):
+    """A policy or checkpoint file is missing, corrupt or does not match the task."""
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """Write to a temporary file and rename, so a crash never leaves a half-written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        torch.save(obj, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def save_policy(path: str | Path, actor: Actor, meta: dict) -> Path:
+    path = Path(path)
+    header = {"obs_dim": actor.obs_dim, "act_dim": actor.act_dim, **meta}
+    atomic_torch_save({"header": json.dumps(header), "actor": actor.state_dict()}, path)
+    return path
+
+
+def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise PolicyError(f"policy file {str(path)!r} does not exist")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        header = json.loads(data["header"])
+        actor = Actor(header["obs_dim"], header["act_dim"], header.get("hidden", 180), header.get("layers", 3))
+        actor.load_state_dict(data["actor"])
+    except PolicyError:
+        raise
+    except Exception as exc:  # corrupt zip, wrong keys, wrong shapes, unpickling refused
+        raise PolicyError(f"policy file {str(path)!r} is corrupt or not a lamarl policy ({type(exc).__name__}: {exc})") from None
+    actor.eval()
+    return actor, header
+
+
+def resolve_policy(ref: str) -> Path:
+    """``shipped``, a run directory (its ``policy.pt``), or a policy file."""
+    if ref == "shipped":
+        if not SHIPPED_POLICY.is_file():
+            raise PolicyError("this installation has no shipped policy (lamarl/policies/lamarl_paper.pt missing)")
+        return SHIPPED_POLICY
+    path = Path(ref)
+    if path.is_dir():
+        if (path / "policy.pt").is_file():
+            return path / "policy.pt"
+        raise PolicyError(f"run directory {ref!r} has no policy.pt yet (training not finished?)")
+    return path
+
+
+class ActorController:
+    """A deterministic learned policy as a controller: ``task -> actor(task.observation())``."""
+
+    def __init__(self, actor: Actor, obs_dim: int | None = None) -> None:
+        self.actor = actor
+        self.obs_dim = obs_dim
+
+    def __call__(self, task) -> torch.Tensor:
+        obs = task.observation()
+        if obs.shape[-1] != self.actor.obs_dim:
+            raise PolicyError(
+                f"policy expects observations of {self.actor.obs_dim} numbers but the task gives {obs.shape[-1]} "
+                "(check --obs-layout, n_hn, n_hc)"
+            )
+        with torch.no_grad():
+            return self.actor(obs)
