@@ -1,0 +1,3 @@
+from lamarl.cli import main
+
+main()
