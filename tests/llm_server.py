@@ -143,7 +143,7 @@ class ScriptedServer:
 
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
-        self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+        self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
 
     @property
     def url(self) -> str:
@@ -160,3 +160,65 @@ class ScriptedServer:
 
     def user_messages(self, i: int) -> list[str]:
         return [m["content"] for m in self.requests[i]["messages"] if m["role"] == "user"]
+
+
+# ---------------------------------------------------------------------------------------------- canned replies
+def paper_sources(mode: str = "robot") -> tuple[str, str]:
+    """The reference functions (bundled ``paper-robot`` / ``paper``) as a model would return them."""
+    from lamarl.functions.bundle import read_sources, resolve_bundle
+
+    policy, reward = read_sources(resolve_bundle("paper-robot" if mode == "robot" else "paper"))
+    return policy, reward
+
+
+ANALYSIS_JSON = {
+    "constraints": [
+        {"name": "entering the target region", "kind": "basic"},
+        {"name": "collision avoidance", "kind": "basic"},
+        {"name": "synchronization with neighbors", "kind": "basic"},
+        {"name": "exploration of unoccupied cells", "kind": "complex"},
+    ],
+    "basic_skills": ["movement towards the target region", "collision avoidance", "synchronization with neighbors"],
+    "key_sub_goals": ["within the target region", "no collision", "at the interior of the unoccupied cells"],
+}
+
+
+def analysis_reply() -> str:
+    return "1. The robots must ...\n2. ...\n\n```json\n" + json.dumps(ANALYSIS_JSON, indent=1) + "\n```"
+
+
+def code_reply(policy: str | None = None, reward: str | None = None, *, think: bool = False) -> str:
+    p, r = paper_sources()
+    body = f"Here are the functions.\n\n```python\nimport numpy as np\n\n{policy or p}\n\n{reward or r}```\n"
+    return ("<think>I should write the policy first.</think>\n" if think else "") + body
+
+
+def official_reply(policy: str | None = None, reward: str | None = None) -> str:
+    p, r = paper_sources()
+    plan = {"key_task_sub_goal": ANALYSIS_JSON["key_sub_goals"], "basic_capabilities": ANALYSIS_JSON["basic_skills"]}
+    return (
+        "### Reasoning\n1. constraints ...\n5. interior: compare with the centroid.\n\n### Code\n"
+        f"```python\n{reward or r}\n\n{policy or p}\n```\n\n```json\n{json.dumps(plan)}\n```\n"
+    )
+
+
+def review_reply(policy_ok: bool = True, reward_ok: bool = True, issue: str = "") -> str:
+    verdict = {
+        "policy_ok": policy_ok,
+        "missing_skills": [] if policy_ok else ["collision avoidance"],
+        "policy_issues": [issue] if (issue and not policy_ok) else [],
+        "reward_ok": reward_ok,
+        "missing_sub_goals": [] if reward_ok else ["no collision"],
+        "reward_issues": [issue] if (issue and not reward_ok) else [],
+    }
+    return "```json\n" + json.dumps(verdict) + "\n```"
+
+
+def official_review_reply(policy_ok: str = "true", reward_ok: str = "true") -> str:
+    out = {
+        "review_output": [
+            {"is_policy_function_ok": policy_ok, "description": "implements attraction, repulsion, sync"},
+            {"is_reward_function_ok": reward_ok, "description": "checks the three sub-goals"},
+        ]
+    }
+    return "```json\n" + json.dumps(out) + "\n```"

@@ -132,7 +132,7 @@ def test_kill_and_resume_finishes_all_episodes(tmp_path):
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert (run / "checkpoint.pt").exists(), proc.stderr.read().decode()[-2000:]
+    assert (run / "checkpoint.pt").exists() or (run / "checkpoint.prev.pt").exists(), proc.stderr.read().decode()[-2000:]
     assert not (run / "policy.pt").exists()  # it was really interrupted
     result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--resume", str(run), "--json"],
                             capture_output=True, text=True, timeout=300)

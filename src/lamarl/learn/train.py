@@ -169,9 +169,12 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "config": self.cfg.model_dump_json(),
         }
+        # new file complete on disk first; then last -> prev, new -> last (a crash in between leaves prev)
+        fresh = self.run_dir / "checkpoint.new.pt"
+        atomic_torch_save(state, fresh)
         if self.checkpoint_path.exists():
             self.checkpoint_path.replace(self.run_dir / "checkpoint.prev.pt")
-        atomic_torch_save(state, self.checkpoint_path)
+        fresh.replace(self.checkpoint_path)
 
     def load_checkpoint(self) -> None:
         errors = []

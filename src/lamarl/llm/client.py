@@ -118,7 +118,9 @@ def prompt_hash(messages: Sequence[Message]) -> str:
 
 @dataclass(frozen=True)
 class ChatRequest:
-    """One chat completion request. ``tag`` names the pipeline stage in logs; it is not part of the key."""
+    """One chat completion request. ``sample`` tells independent samples of one prompt apart (trials) and
+    ``attempt`` re-asks of the same messages; both are part of the cache key but not sent. ``tag`` names
+    the pipeline stage in logs and is not part of the key."""
 
     model: str
     messages: tuple[Message, ...]
@@ -126,6 +128,7 @@ class ChatRequest:
     max_tokens: int | None = None
     seed: int | None = None
     sample: int = 0
+    attempt: int = 0
     tag: str = ""
 
     def options(self) -> dict:
@@ -133,6 +136,8 @@ class ChatRequest:
 
     def key(self) -> str:
         body = {"model": self.model, "messages": [dict(m) for m in self.messages], "options": self.options(), "sample": self.sample}
+        if self.attempt:  # a re-ask of the same messages (official protocol) must not hit the first reply
+            body["attempt"] = self.attempt
         return sha256_text(canonical_json(body))
 
 
@@ -286,7 +291,7 @@ class OpenAICompatibleClient:
                         f"{self.base_url} answered {exc.status_code}: {_api_message(exc)}"
                     ) from None
                 last = exc
-            except oa.APIResponseValidationError as exc:
+            except (oa.APIResponseValidationError, ValueError) as exc:  # ValueError: a body that is not JSON
                 last = exc
             else:
                 reply = self._reply(completion, time.perf_counter() - t0, attempt + 1)
@@ -450,6 +455,7 @@ def _request_record(request: ChatRequest) -> dict:
         "messages": [dict(m) for m in request.messages],
         "options": request.options(),
         "sample": request.sample,
+        "attempt": request.attempt,
     }
 
 
@@ -496,6 +502,7 @@ class RecordingClient:
             "base_url": self.base_url,
             "options": request.options(),
             "sample": request.sample,
+            "attempt": request.attempt,
             "messages": [dict(m) for m in request.messages],
             **extra,
         }
@@ -544,3 +551,38 @@ class RecordingClient:
 
 def _usage(reply: ChatReply) -> dict:
     return {"prompt_tokens": reply.prompt_tokens, "completion_tokens": reply.completion_tokens}
+
+
+def open_client(
+    model: str,
+    run_dir: str | Path,
+    *,
+    base_url: str | None = None,
+    api_key: str | None = None,
+    timeout_s: float = 120.0,
+    replay: bool = False,
+    cache_dir: str | Path | None = None,
+    max_requests: int | None = None,
+    max_tokens: int | None = None,
+    retry: RetryPolicy = RetryPolicy(),
+) -> RecordingClient:
+    """The client the commands use: an OpenAI-compatible server (none when replaying) behind the
+    recorder, logging to ``<run_dir>/llm/requests.jsonl`` and caching under ``cache_dir`` (default
+    ``<run_dir>/llm/cache``)."""
+    if not model:
+        raise LLMRequestError("no model given (--model or $LAMARL_LLM_MODEL)")
+    run_dir = Path(run_dir)
+    cache = Path(cache_dir) if cache_dir is not None else run_dir / "llm" / "cache"
+    if replay and not cache.is_dir():
+        raise ReplayMiss(f"replay needs recorded replies, and {cache} does not exist (pass --cache-dir)")
+    inner = None if replay else OpenAICompatibleClient(
+        model, base_url=base_url, api_key=api_key, timeout_s=timeout_s, retry=retry
+    )
+    return RecordingClient(
+        inner,
+        log_path=run_dir / "llm" / "requests.jsonl",
+        cache_dir=cache,
+        mode="replay" if replay else "cache",
+        budget=Budget(max_requests=max_requests, max_tokens=max_tokens),
+        model=model,
+    )

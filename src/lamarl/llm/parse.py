@@ -128,26 +128,46 @@ def _drop_provided_imports(source: str, tree: ast.Module) -> str:
 
 def split_functions(source: str, entry_points: Sequence[str]) -> dict[str, str]:
     """One source per entry point: the module without the *other* entry points' definitions, so shared
-    helpers and constants are kept in each. ``source`` must parse."""
+    helpers and constants are kept in each. When an entry point is defined twice (a draft, then the
+    final version), the last definition is kept. ``source`` must parse."""
     tree = ast.parse(source)
     lines = source.splitlines()
-    spans: dict[str, tuple[int, int]] = {}
+    spans: dict[str, list[tuple[int, int]]] = {}
     for node in tree.body:
         if isinstance(node, ast.FunctionDef) and node.name in entry_points:
             first = min([node.lineno] + [d.lineno for d in node.decorator_list])
-            spans[node.name] = (first - 1, node.end_lineno)
+            spans.setdefault(node.name, []).append((first - 1, node.end_lineno))
     missing = [e for e in entry_points if e not in spans]
     if missing:
         raise ReplyFormatError(f"the code does not define {', '.join(missing)}")
     out = {}
     for name in entry_points:
-        skip = set()
-        for other, (a, b) in spans.items():
-            if other != name:
+        skip: set[int] = set()
+        for other, ranges in spans.items():
+            for a, b in ranges if other != name else ranges[:-1]:
                 skip.update(range(a, b))
         kept = [line for i, line in enumerate(lines) if i not in skip]
         out[name] = re.sub(r"\n{3,}", "\n\n", "\n".join(kept)).strip() + "\n"
     return out
+
+
+def drop_stubs(source: str, names: Sequence[str]) -> str:
+    """Remove top-level definitions of ``names`` whose body is only a docstring, ``pass`` or ``...``:
+    models often copy the API stubs of the prompt, which would shadow the real APIs."""
+    tree = ast.parse(source)
+    lines = source.splitlines()
+    skip: set[int] = set()
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef) and node.name in names and all(
+            isinstance(s, ast.Pass) or (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))
+            for s in node.body
+        ):
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            skip.update(range(first - 1, node.end_lineno))
+    if not skip:
+        return source
+    kept = [line for i, line in enumerate(lines) if i not in skip]
+    return re.sub(r"\n{3,}", "\n\n", "\n".join(kept)).strip() + "\n"
 
 
 def extract_json(text: str, required_keys: Sequence[str] = ()) -> dict:
