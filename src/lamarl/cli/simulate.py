@@ -113,26 +113,40 @@ def demo(
     steps: int = typer.Option(200, "--steps", min=1, help="steps per shape"),
     json_out: bool = JsonOpt,
 ) -> None:
-    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift assembles a letter
-    sequence; writes trajectory PNG, GIF and a metrics table into a run directory."""
+    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift and the shipped LAMARL
+    policy assemble the letters L-A-M-A-R-L in turn; writes trajectory PNGs, GIFs and a metrics table
+    into a run directory."""
+    from lamarl.controllers import make_controller
+    from lamarl.evaluate import evaluate_sequence
+    from lamarl.learn.policy import SHIPPED_POLICY, ActorController, load_policy_file
+    from lamarl.tasks.assembly import AssemblyConfig
+
     set_threads("cpu")
     shapes = list("LAMARL")  # the swarm spells the project name
     directory = run_dir("assembly", "demo", seed, out)
-    config = task_config(30, 0.1, 0.4, "area")
-    stderr.print(f"[demo] Mean-shift, 30 robots, shapes {' -> '.join(shapes)}, {steps} steps each")
-    results, run, task = run_sequence("meanshift", shapes, config, steps=steps, seed=seed, envs=1, device="cpu", record=True)
-    media = write_media(run, task, results, steps, png=directory / "meanshift_trajectories.png",
-                        gif=directory / "meanshift.gif", mp4=None, title="Mean-shift")
-    table_md = markdown_table(results)
+    methods = {"meanshift": (lambda task: make_controller("meanshift"), task_config(30, 0.1, 0.4, "area"))}
+    if SHIPPED_POLICY.is_file():
+        actor, header = load_policy_file(SHIPPED_POLICY)
+        methods["lamarl"] = (lambda task: ActorController(actor), AssemblyConfig.model_validate(header["task"]))
+    else:
+        stderr.print("[demo] no shipped policy in this installation; showing Mean-shift only")
     command = f"lamarl demo --seed {seed} --steps {steps}"
-    (directory / "metrics.md").write_text(f"Produced by `{command}`\n\n## Mean-shift\n\n{table_md}")
-    doc = {"command": command, "run_dir": str(directory), "methods": {"meanshift": [r.to_dict() for r in results]}, "media": media}
+    doc = {"command": command, "run_dir": str(directory), "shapes": shapes, "methods": {}, "media": []}
+    report = [f"Produced by `{command}` (30 robots, {steps} steps per shape, shapes in sequence).\n"]
+    console = Console(stderr=json_out)
+    for name, (make, config) in methods.items():
+        stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")
+        results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
+        doc["media"] += write_media(run, task, results, steps, png=directory / f"{name}_trajectories.png",
+                                    gif=directory / f"{name}.gif", mp4=None, title=name)
+        doc["methods"][name] = [r.to_dict() for r in results]
+        report.append(f"## {name}\n\n{markdown_table(results)}")
+        console.print(results_table(name, results))
+    (directory / "metrics.md").write_text("\n".join(report))
     (directory / "metrics.json").write_text(json.dumps(doc, indent=2))
     if json_out:
         emit_json(doc)
         return
-    console = Console()
-    console.print(results_table("Mean-shift", results))
     console.print(f"run directory: {directory}")
 
 
