@@ -179,3 +179,13 @@ def test_compiled_policy_output_contract(snapshots):
     reward = compiled.reward(snapshots[0])
     assert reward.shape == (snapshots[0].n_envs, snapshots[0].n_robots)
     assert not compiled.has_policy
+
+
+def test_polygon_shapes():
+    from lamarl.errors import ShapeError
+    from lamarl.shapes import region_from_polygon
+
+    triangle = region_from_polygon([(0, 0), (2, 0), (1, 1.7)], "triangle")
+    assert 350 < triangle.n_cell < 600 and abs(triangle.area - 1.6) < 1e-9
+    with pytest.raises(ShapeError, match="at least 3"):
+        region_from_polygon([(0, 0), (1, 1)])

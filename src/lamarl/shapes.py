@@ -172,6 +172,26 @@ def region_from_mask(
     return Region(name=name, cells=pts * l_cell, l_cell=l_cell, grid=grid)
 
 
+def region_from_polygon(
+    vertices, name: str = "polygon", *, resolution_px: int = 800, **discretise
+) -> Region:
+    """A shape from polygon vertices ``[(x, y), ...]`` (any units, y up), rasterised then discretised."""
+    from PIL import Image, ImageDraw
+
+    pts = np.asarray(vertices, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) < 3 or not np.isfinite(pts).all():
+        raise ShapeError(f"shape {name!r}: a polygon needs at least 3 finite (x, y) vertices")
+    span = float((pts.max(0) - pts.min(0)).max())
+    if span <= 0:
+        raise ShapeError(f"shape {name!r}: the polygon has no extent")
+    scale = (resolution_px - 1) / span
+    px = (pts - pts.min(0)) * scale
+    px[:, 1] = (resolution_px - 1) - px[:, 1]  # image rows grow downwards
+    canvas = Image.new("L", (resolution_px, resolution_px), 0)
+    ImageDraw.Draw(canvas).polygon([tuple(p) for p in px], fill=255)
+    return region_from_mask(np.asarray(canvas) > 127, name, **discretise)
+
+
 def _glyph_mask(text: str, size_px: int = 600) -> np.ndarray:
     """Render one glyph of DejaVu Sans Bold (shipped inside matplotlib) as a boolean mask."""
     from matplotlib import font_manager
