@@ -134,15 +134,16 @@ def animate(
     return path
 
 
-def plot_curves(xs: Sequence[float], series: dict[str, Sequence[float]], path: str | Path, xlabel: str, ylabel: str) -> Path:
-    """Learning curves: one line per series."""
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=110)
-    for name, ys in series.items():
-        ax.plot(xs[: len(ys)], ys, label=name)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+def plot_curves(xs: Sequence[float], panels: dict[str, dict[str, Sequence[float]]], path: str | Path, xlabel: str) -> Path:
+    """Learning curves: one panel per metric (its title is the y label), one line per series."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.2), dpi=110, squeeze=False)
+    for ax, (ylabel, series) in zip(axes[0], panels.items()):
+        for name, ys in series.items():
+            ax.plot(xs[: len(ys)], ys, label=name)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
@@ -10,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, emit_json, markdown_table, results_table, run_dir, set_threads, stderr
+from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, emit_json, results_table, run_dir, set_threads, stderr
 from lamarl.errors import ConfigError
 
 
@@ -34,12 +33,38 @@ def _run(trainer, json_out: bool) -> dict:
 
         trainer.progress = progress
         summary = trainer.run()
+    curves = write_learning_curves(trainer.run_dir)
+    if curves:
+        summary["learning_curves"] = str(curves)
     if json_out:
         emit_json(summary)
     else:
         Console().print(f"done: {summary['episodes_done']} episodes in {summary['wall_seconds']:.1f} s "
                         f"({summary['seconds_per_episode']:.3f} s/episode); run directory {summary['run_dir']}")
     return summary
+
+
+def write_learning_curves(directory: Path) -> Optional[Path]:
+    """``learning_curves.png`` from the run's ``eval.csv``: M1, M2 and collisions of each evaluation shape."""
+    import csv
+
+    from lamarl.viz import plot_curves
+
+    path = directory / "eval.csv"
+    if not path.is_file():
+        return None
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    if len(rows) < 2:
+        return None
+    episodes = [float(r["episode"]) for r in rows]
+    shapes = sorted({k.split("/")[0] for k in rows[0] if k.endswith("/m1") and not k.startswith("mean")})
+    panels = {
+        "coverage M1": {s: [float(r[f"{s}/m1"]) for r in rows] for s in shapes},
+        "uniformity M2 (variance)": {s: [float(r[f"{s}/m2"]) for r in rows] for s in shapes},
+        "colliding pairs (sum over eval steps)": {s: [float(r[f"{s}/collisions"]) for r in rows] for s in shapes},
+    }
+    return plot_curves(episodes, panels, directory / "learning_curves.png", "training episode")
 
 
 def train(
