@@ -7,8 +7,6 @@ configuration (robot positions / velocities and target cells), so tests can chec
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 
@@ -59,8 +57,6 @@ def pairs(flat: torch.Tensor) -> list[tuple[float, float]]:
     """A flat ``[2k]`` vector as a list of (x, y) tuples."""
     return [(float(a), float(b)) for a, b in flat.reshape(-1, 2).tolist()]
 
-
-SQRT2 = math.sqrt(2.0)
 
 
 @pytest.fixture

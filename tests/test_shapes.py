@@ -282,8 +282,6 @@ def test_16bit_black_on_white_png(tmp_png):
     assert get_shape(str(tmp_png(Image.fromarray(a), "bw16.png"))).n_cell == 484
 
 
-@pytest.mark.xfail(strict=True, reason="load_mask: PIL converts I;16 to L by clipping, so every grey >= 255/65535 "
-                                       "becomes white (reported to the lead)")
 def test_16bit_grey_levels_png(tmp_png):
     a = np.full((200, 200), 60000, dtype=np.uint16)  # light grey background (92 %)
     a[50:150, 50:150] = 10000  # dark grey square (15 %)

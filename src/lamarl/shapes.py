@@ -232,7 +232,13 @@ def load_mask(path: str | Path, threshold: float | None = None) -> np.ndarray:
                 rgba = img.convert("RGBA")
                 white = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
                 img = Image.alpha_composite(white, rgba)
-            gray = np.asarray(img.convert("L"), dtype=np.uint8)
+            if img.mode in ("I", "I;16", "I;16B", "I;16L", "F"):
+                # 16/32-bit grey: PIL's convert("L") clips instead of scaling, so rescale by hand
+                raw = np.asarray(img, dtype=np.float64)
+                full_scale = 65535.0 if img.mode.startswith("I;16") else max(float(raw.max()), 1.0)
+                gray = np.round(np.clip(raw / full_scale, 0.0, 1.0) * 255).astype(np.uint8)
+            else:
+                gray = np.asarray(img.convert("L"), dtype=np.uint8)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise ShapeError(f"{str(path)!r} is not a readable image ({type(exc).__name__}: {exc})") from None
     if gray.size == 0:

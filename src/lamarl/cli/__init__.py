@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 
 import typer
+from pydantic import ValidationError
 
 from lamarl.errors import LamarlError
 
@@ -46,6 +47,11 @@ def main() -> None:
         app()
     except LamarlError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except ValidationError as exc:  # a config model refused a value
+        first = exc.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        print(f"error: invalid value for {where}: {first['msg']}", file=sys.stderr)
         raise SystemExit(2) from None
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -21,9 +21,13 @@ Adaptation (stated, not hidden):
   ``||u||`` at the simulator's ``v_max`` instead of Matlab's 5 m/s.
 * Like the original, Mean-shift sets its ``r_avoid`` from the shape by its equality condition
   (``equality_r_avoid``); ``r_avoid`` in the config overrides it.
-* The gains are the Matlab ones (10, 5, 15, 25, 1). They are in 1/s on distances, and the LAMARL scale
-  shrinks distances (r_sense 2.5 -> 0.4 m) and speeds (5 -> 0.8 m/s) by about the same factor, so they
-  transfer unchanged. Occupancy means "a neighbour within r_avoid of the cell centre" (the paper's
+* The gains are the Matlab ones (10, 5, 15, 1) except one. They are in 1/s on distances, and the
+  LAMARL scale shrinks distances (r_sense 2.5 -> 0.4 m) and speeds (5 -> 0.8 m/s) by about the same
+  factor, so they transfer. The exception, stated as a hand tuning: the avoidance gain kappa_a = 25
+  was set for dt = 0.01 s; at dt = 0.1 s its discrete loop overshoots, robots chatter into each
+  other (R, 300 steps: 11 colliding pairs in the last 100 steps, coverage 0.51). We tried
+  25, 10 and 5 on R, L, plus, B, O, T and kept 5, the only one with (almost) no collisions once
+  assembled (0-5 pairs in the last 100 steps, coverage 0.56-0.57). Occupancy means "a neighbour within r_avoid of the cell centre" (the paper's
   occupancy radius) instead of Matlab's square of cells.
 """
 
@@ -50,7 +54,7 @@ class MeanShiftConfig(BaseModel):
     halo_width: float = Field(0.6, gt=0, description="grey halo width (m) over which entering speed fades")
     k_fill: float = Field(5.0, description="fill mean-shift gain kappa_1 (1/s)")
     k_explore: float = Field(15.0, description="explore mean-shift gain kappa_2 (1/s)")
-    k_avoid: float = Field(25.0, description="collision-avoidance gain kappa_a")
+    k_avoid: float = Field(5.0, description="collision-avoidance gain kappa_a (Matlab: 25; see module docstring)")
     k_consensus: float = Field(1.0, description="velocity-consensus gain kappa_c")
     k_track: float = Field(10.0, gt=0, description="velocity-tracking gain (1/s), Matlab's lag")
     r_avoid: float | None = Field(

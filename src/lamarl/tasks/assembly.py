@@ -40,7 +40,7 @@ Episode End:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable, Literal
 
 import torch
@@ -247,7 +247,12 @@ class AssemblyTask:
         self.pos[idx] = torch.where(use_arena, arena, cluster)
         self.vel[idx] = self._uniform((n, N, 2), -cfg.init_speed, cfg.init_speed)
         self.elapsed[idx] = 0
-        self.perception = self.perceive()
+        fresh = self.perceive()
+        if env_index is None or self.perception is None:
+            self.perception = fresh
+        else:  # other envs keep their perception (and their random cell subsets) untouched
+            for f in fields(Perception):
+                getattr(self.perception, f.name)[idx] = getattr(fresh, f.name)[idx]
         return self.observation(), self._info()
 
     def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:

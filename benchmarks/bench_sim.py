@@ -1,0 +1,182 @@
+"""Simulator throughput benchmark (run on demand; not part of the test suite).
+
+Measures robot-steps per second (n_envs * n_robots * steps / wall time) for
+
+* (a) physics only: :func:`lamarl.sim.physics.integrate` (contacts, walls, semi-implicit Euler);
+* (b) the full task step: :meth:`lamarl.tasks.assembly.AssemblyTask.step` (physics, perception,
+  observation building; 26 letters, paper layout, 190-dim observations);
+* (c) Mean-shift in closed loop at N = 30: controller + task step.
+
+Actions are uniform random in [-1, 1]^2, drawn inside the timed loop (cheap next to the step). Each
+number is the median over several repeats after one warm-up step; one torch thread. Combinations whose
+estimated peak memory exceeds ``--max-gb`` (default 4) are skipped and marked in the table. Swarms larger
+than the shape allows (N = 100, 1000 at r_avoid 0.1) run with ``check_feasible=False``: the benchmark
+measures cost, not task quality.
+
+Usage::
+
+    python benchmarks/bench_sim.py            # full run (minutes)
+    python benchmarks/bench_sim.py --quick    # short run (~1-2 min on 2 cores)
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+from typing import Callable
+
+import torch
+
+from lamarl.controllers import MeanShiftController
+from lamarl.sim.physics import PhysicsConfig, integrate
+from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
+
+N_ROBOTS = (30, 100, 1000)
+N_ENVS = (1, 64, 1024)
+C_MAX = 500  # most cells of any built-in letter (plus: 500)
+
+
+def physics_bytes(E: int, N: int) -> float:
+    # contact_forces: diff [E,N,N,2], dist, overlap, scale [E,N,N], scale*diff [E,N,N,2] (float32)
+    return 4.0 * E * N * N * 7
+
+
+def task_bytes(E: int, N: int, M: int = 80) -> float:
+    pair = 4.0 * E * N * N * 4  # cdist, masked copy, topk / bool masks
+    cells = 4.0 * E * N * C_MAX * 6  # cell distances, masked copy, bool masks, random keys / scores
+    obs = 4.0 * E * N * (M * 4 + 200)  # gathered cell positions, observation pieces
+    return physics_bytes(E, N) + pair + cells + obs
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_steps(step: Callable[[], None], device: torch.device, repeats: int, target_s: float, max_steps: int):
+    """Median seconds per step: one warm-up step, then ``repeats`` runs of k steps (k sized to ~target_s)."""
+    _sync(device)
+    t0 = time.perf_counter()
+    step()
+    _sync(device)
+    warm = time.perf_counter() - t0
+    k = int(max(1, min(max_steps, round(target_s / max(warm, 1e-7)))))
+    per_step = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(k):
+            step()
+        _sync(device)
+        per_step.append((time.perf_counter() - t0) / k)
+    return statistics.median(per_step), k
+
+
+def bench_physics(E: int, N: int, device: torch.device, gen: torch.Generator, **kw) -> float:
+    cfg = PhysicsConfig()
+    inner = cfg.arena_half - cfg.body_radius
+    state = {
+        "pos": (torch.rand(E, N, 2, generator=gen, device=device) * 2 - 1) * inner,
+        "vel": torch.rand(E, N, 2, generator=gen, device=device) - 0.5,
+    }
+
+    def step():
+        action = torch.rand(E, N, 2, generator=gen, device=device) * 2 - 1
+        state["pos"], state["vel"] = integrate(state["pos"], state["vel"], action, cfg)
+
+    with torch.no_grad():
+        return time_steps(step, device, **kw)[0]
+
+
+def make_task(E: int, N: int, device: torch.device) -> AssemblyTask:
+    cfg = AssemblyConfig(n_robots=N, check_feasible=False, max_steps=None)
+    task = AssemblyTask(cfg, n_envs=E, device=device)
+    task.reset(seed=0)
+    return task
+
+
+def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, **kw) -> float:
+    task = make_task(E, N, device)
+
+    def step():
+        action = torch.rand(E, N, 2, generator=gen, device=device) * 2 - 1
+        task.step(action)
+
+    with torch.no_grad():
+        return time_steps(step, device, **kw)[0]
+
+
+def bench_meanshift(E: int, N: int, device: torch.device, **kw) -> float:
+    task = make_task(E, N, device)
+    ctrl = MeanShiftController()
+
+    def step():
+        task.step(ctrl(task))
+
+    with torch.no_grad():
+        return time_steps(step, device, **kw)[0]
+
+
+def fmt_rate(seconds: float, E: int, N: int) -> str:
+    return f"{E * N / seconds:,.0f}"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short run: 3 repeats of ~0.15 s each")
+    ap.add_argument("--repeats", type=int, default=None, help="repeats per number (median reported)")
+    ap.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--max-gb", type=float, default=4.0, help="skip combinations estimated above this")
+    args = ap.parse_args(argv)
+
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    repeats = args.repeats or (3 if args.quick else 7)
+    kw = dict(repeats=repeats, target_s=0.15 if args.quick else 1.0, max_steps=200 if args.quick else 2000)
+    gen = torch.Generator(device=device).manual_seed(0)
+
+    print(f"# lamarl simulator benchmark{' (--quick)' if args.quick else ''}\n")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), device {device}, "
+          f"{platform.processor() or platform.machine()}, python {platform.python_version()}; "
+          f"median of {repeats} repeats; robot-steps/s = n_envs * N * steps / s\n")
+
+    print("| N | n_envs | physics only (robot-steps/s) | task.step with obs (robot-steps/s) | task.step ms/step |")
+    print("|---:|---:|---:|---:|---:|")
+    results = {}
+    for N in N_ROBOTS:
+        for E in N_ENVS:
+            cells = []
+            pb, tb = physics_bytes(E, N) / 1e9, task_bytes(E, N) / 1e9
+            if pb > args.max_gb:
+                cells.append(f"skipped (~{pb:.0f} GB)")
+            else:
+                s = bench_physics(E, N, device, gen, **kw)
+                results[("physics", N, E)] = s
+                cells.append(fmt_rate(s, E, N))
+            if tb > args.max_gb:
+                cells += [f"skipped (~{tb:.0f} GB)", "-"]
+            else:
+                s = bench_task(E, N, device, gen, **kw)
+                results[("task", N, E)] = s
+                cells += [fmt_rate(s, E, N), f"{s * 1e3:.2f}"]
+            print(f"| {N} | {E} | " + " | ".join(cells) + " |", flush=True)
+
+    print("\n| controller | N | n_envs | closed loop (robot-steps/s) | ms/step |")
+    print("|---|---:|---:|---:|---:|")
+    for E in (1, 64):
+        s = bench_meanshift(E, 30, device, **kw)
+        results[("meanshift", 30, E)] = s
+        print(f"| Mean-shift + task.step | 30 | {E} | {fmt_rate(s, E, 30)} | {s * 1e3:.2f} |", flush=True)
+
+    print("\nms/step at n_envs=1, N=30: "
+          f"physics {results[('physics', 30, 1)] * 1e3:.3f} ms, "
+          f"task.step {results[('task', 30, 1)] * 1e3:.3f} ms, "
+          f"Mean-shift + task.step {results[('meanshift', 30, 1)] * 1e3:.3f} ms "
+          f"(a 200-step episode: {results[('task', 30, 1)] * 200:.2f} s of task.step)")
+
+
+if __name__ == "__main__":
+    main()

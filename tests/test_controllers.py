@@ -1,0 +1,201 @@
+"""Hand-written controllers (Mean-shift, rule, random): hand-computed commands and closed-loop checks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from conftest import make_task
+from lamarl.controllers import (
+    MeanShiftConfig,
+    MeanShiftController,
+    RandomController,
+    RuleConfig,
+    RuleController,
+    cosine_kernel,
+)
+from lamarl.controllers.meanshift import equality_r_avoid
+from lamarl.evaluate import evaluate_shapes
+from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
+
+
+def close(a, b, atol=1e-5):
+    torch.testing.assert_close(torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32),
+                               atol=atol, rtol=0)
+
+
+def rho(d, r=0.4):
+    return 0.5 * (1.0 + math.cos(math.pi * d / r))
+
+
+def test_cosine_kernel():
+    d = torch.tensor([0.0, 0.1, 0.2, 0.4, 0.5])
+    close(cosine_kernel(d, 0.4), [1.0, rho(0.1), 0.5, 0.0, 0.0])
+
+
+def test_equality_r_avoid():
+    task = AssemblyTask(AssemblyConfig(shapes="R"), n_envs=2)
+    task.reset(seed=0)
+    # n_cell l_cell^2 = 1.6 m^2 = 30 pi r^2 -> r = 0.13029
+    close(equality_r_avoid(task).flatten(), [0.130294, 0.130294])
+    close(equality_r_avoid(task, 0.2).flatten(), [0.2, 0.2])
+
+
+# ---------------------------------------------------------------------------------------------- output range
+@pytest.mark.parametrize(
+    "make", [MeanShiftController, RuleController, RandomController], ids=["meanshift", "rule", "random"]
+)
+def test_output_shape_and_range(make):
+    task = AssemblyTask(AssemblyConfig(shapes=("R", "plus")), n_envs=3)
+    task.reset(seed=5)
+    ctrl = make()
+    for _ in range(3):
+        a = ctrl(task)
+        assert a.shape == (3, 30, 2) and a.dtype == torch.float32
+        assert torch.isfinite(a).all()
+        assert a.abs().max() <= 1.0
+        task.step(a)
+
+
+def test_random_controller_is_seeded_and_uniform():
+    task = AssemblyTask(AssemblyConfig(shapes="R"), n_envs=64)
+    task.reset(seed=0)
+    a = RandomController()(task)
+    task.reset(seed=0)
+    b = RandomController()(task)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert a.min() >= -1 and a.max() <= 1
+    assert abs(float(a.mean())) < 0.03 and abs(float(a.var()) - 1 / 3) < 0.02  # U(-1, 1): var 1/3
+
+
+# ---------------------------------------------------------------------------------------------- rule, by hand
+def test_rule_entering_outside():
+    # alone, outside (only cell 1 m away, beyond r_sense): a = k1 * unit(q - p) - v
+    task = make_task([(0.0, 0.0)], [(0.2, 0.1)], [(1.0, 0.0)])
+    close(RuleController()(task), [[[0.8, -0.1]]])
+
+
+def test_rule_exploration_inside():
+    # inside (cell under the robot, occupied by it); free cells c1 (0.2, 0) and c2 (0, -0.3)
+    task = make_task([(0.0, 0.0)], cells=[(0.02, 0.0), (0.2, 0.0), (0.0, -0.3)])
+    w1, w2 = rho(0.2), rho(0.3)
+    expected = torch.tensor([w1 * 0.2, -w2 * 0.3]) / (w1 + w2)  # psi-weighted mean offset
+    close(RuleController(RuleConfig(k_explore=1.0))(task), expected.view(1, 1, 2))
+    close(RuleController()(task), [[[1.0, -1.0]]])  # k2 = 15 saturates both components
+
+
+def test_rule_spring_and_consensus():
+    # two robots inside (a cell under each, both occupied -> no listed cells), 0.15 apart
+    task = make_task([(0.0, 0.0), (0.15, 0.0)], [(0.0, 0.04), (0.0, -0.04)], [(0.0, 0.0), (0.15, 0.0)])
+    # collision distance 2*0.1: spring -17 (0.2/0.15 - 1)(p_j - p_i) = -0.85 ; consensus 5 (v_j - v_i) = -+0.4
+    close(RuleController(RuleConfig(r_avoid=0.1))(task), [[[-0.85, -0.4], [0.85, 0.4]]])
+    # default: equality r_avoid sqrt(2 * 0.01 / (2 pi)) = 0.056 -> collision distance 0.113 < 0.15, no spring
+    close(RuleController()(task), [[[0.0, -0.4], [0.0, 0.4]]])
+
+
+def test_rule_consensus_only_within_r_sense():
+    # r0 at the origin sees r1 (0.3 away) but not r2 (0.5 away); every robot sits on its own cell
+    pos = [(0.0, 0.0), (0.3, 0.0), (-0.5, 0.0)]
+    task = make_task(pos, [(0.0, 0.0), (0.1, 0.0), (0.5, 0.0)], pos)
+    # 5 * mean over sensed neighbours of (v_j - v_i): r0 -> 5 * 0.1 ; r1 -> 5 * (0 - 0.1) ; r2 alone -> 0
+    close(RuleController()(task), [[[0.5, 0.0], [-0.5, 0.0], [0.0, 0.0]]])
+
+
+# ---------------------------------------------------------------------------------------------- Mean-shift, by hand
+def test_meanshift_entering_far_from_shape():
+    # alone, 2 m from the only cell: grey 1 -> u = 10 * unit = (10, 0), saturated to v_max = 0.8;
+    # force = clip(10 (u - v)) = (10 * 0.05, 10 * -0.03)
+    task = make_task([(0.0, 0.0)], [(0.75, 0.03)], [(2.0, 0.0)])
+    ctrl = MeanShiftController()
+    close(ctrl.desired_velocity(task), [[[10.0, 0.0]]])
+    close(ctrl(task), [[[0.5, -0.3]]])
+
+
+def test_meanshift_halo_grey_level():
+    # 0.3 m outside, halo 0.6 m: grey = 0.5 -> u = 10 * 0.5 * unit = 5 (kernel radius r_sense 0.2: no cell in it)
+    task = make_task([(0.0, 0.0)], cells=[(0.0, 0.3)], r_sense=0.2)
+    close(MeanShiftController().desired_velocity(task), [[[0.0, 5.0]]])
+    task = make_task([(0.0, 0.0)], cells=[(0.0, -0.3), (5.0, 5.0)])
+    # the cell (0, -0.3) is also within the kernel: fill + explore mean points add 20 * (0, -0.3)
+    close(MeanShiftController().desired_velocity(task), [[[0.0, -5.0 - 20 * 0.3]]], atol=1e-4)
+
+
+def test_meanshift_exploration_ignores_own_occupancy():
+    # r0 inside at the origin; r1 inside at (0.2, 0.05), 0.206 apart (no avoidance at r_avoid 0.1);
+    # cells c0 (0.02, 0) under r0 and c1 (0.2, 0) under r1.
+    task = make_task([(0.0, 0.0), (0.2, 0.05)], [(0.0, 0.0), (0.1, 0.0)], [(0.02, 0.0), (0.2, 0.0)])
+    ctrl = MeanShiftController(MeanShiftConfig(r_avoid=0.1))
+    u = ctrl.desired_velocity(task)[0, 0]
+    w0, w1 = rho(0.02), rho(0.2)
+    m_fill = (w0 * 0.02 + w1 * 0.2) / (w0 + w1)  # x offset of the fill mean point
+    m_exp = 0.02  # c1 is occupied by the neighbour; c0 (own cell) stays a candidate
+    consensus = 0.1  # mean(v_j - v_i)
+    close(u, [5 * m_fill + 15 * m_exp + consensus, 0.0])
+
+
+def test_meanshift_avoidance():
+    # two robots 0.15 apart, far (3 m) from the only cell; collision distance 2 * 0.1
+    task = make_task([(-1.0, 0.0), (-0.85, 0.0)], cells=[(2.0, 0.0)])
+    u = MeanShiftController(MeanShiftConfig(r_avoid=0.1, k_avoid=25.0)).desired_velocity(task)
+    # entering (10, 0) each ; avoidance 25 (0.2/0.15 - 1) = 8.333 along p_i - p_j
+    close(u, [[[10.0 - 25 / 3, 0.0], [10.0 + 25 / 3, 0.0]]], atol=1e-4)
+    default = MeanShiftController(MeanShiftConfig(r_avoid=0.1)).desired_velocity(task)  # k_avoid 5
+    close(default, [[[10.0 - 5 / 3, 0.0], [10.0 + 5 / 3, 0.0]]], atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------- closed loop
+@pytest.fixture(scope="module")
+def letter_r_runs():
+    """Each controller on letter R, 30 robots, 300 steps, seed 0, fixed pose (the paper's protocol)."""
+    runs = {}
+    for name, make in (("meanshift", MeanShiftController), ("rule", RuleController), ("random", RandomController)):
+        results, rollouts = evaluate_shapes(lambda task: make(), ["R"], AssemblyConfig(), steps=300, seed=0)
+        runs[name] = (results[0], rollouts["R"])
+    return runs
+
+
+def _final(run, steps=100):
+    return (
+        float(run.coverage[-steps:].mean()),
+        int(run.collisions[-steps:].sum()),
+        float(run.uniformity[-steps:].mean()),
+    )
+
+
+def test_evaluate_shapes_protocol(letter_r_runs):
+    result, run = letter_r_runs["meanshift"]
+    assert result.shape == "R" and result.steps == 300 and result.n_envs == 1
+    assert run.coverage.shape == (300, 1)
+    assert result.m1_mean == pytest.approx(float(run.coverage.double().mean()))
+
+
+def test_meanshift_assembles_letter_r(letter_r_runs):
+    # measured (seed 0, torch 2.13 CPU): final-100 coverage 0.512, 11 colliding pairs (all near misses,
+    # min distance 0.188 vs 0.2), M2 11.7 ; seeds 1, 2: coverage 0.507 / 0.498, 16 / 12 pairs
+    coverage, collisions, m2 = _final(letter_r_runs["meanshift"][1])
+    assert coverage > 0.45
+    assert collisions <= 30
+    assert m2 < 25.0
+
+
+def test_meanshift_no_collisions_in_final_100_steps(letter_r_runs):
+    _, collisions, _ = _final(letter_r_runs["meanshift"][1])
+    assert collisions == 0
+
+
+def test_rule_assembles_letter_r(letter_r_runs):
+    # measured (seed 0): final-100 coverage 0.567, 0 collisions, M2 6.25 ; seeds 1, 2: 0.568 / 0.572, 0 / 0
+    coverage, collisions, m2 = _final(letter_r_runs["rule"][1])
+    assert coverage > 0.5
+    assert collisions == 0
+    assert m2 < 15.0
+
+
+def test_random_is_a_poor_baseline(letter_r_runs):
+    # measured (seed 0): final-100 coverage 0.025, 170 colliding pairs, M2 1769
+    coverage, collisions, m2 = _final(letter_r_runs["random"][1])
+    assert coverage < 0.15
+    assert m2 > 200.0
+    assert coverage < _final(letter_r_runs["rule"][1])[0] / 3
