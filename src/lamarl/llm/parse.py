@@ -8,8 +8,10 @@ back to the model in a repair round.
 from __future__ import annotations
 
 import ast
+import functools
 import json
 import re
+import threading
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -18,6 +20,21 @@ from lamarl.errors import LamarlError
 PYTHON_TAGS = {"python", "py", "python3", "py3"}
 #: imports of what the namespace already provides (``np``, ``math``); dropped rather than rejected
 PROVIDED_IMPORTS = {("numpy", "np"), ("math", "math"), ("math", None), ("numpy", None)}
+
+
+#: CPython 3.11 races when threads build ASTs at once ("SystemError: AST constructor recursion depth
+#: mismatch", python/cpython#106905): every AST use that may run beside another thread holds this lock
+#: (here, the pipeline around the safe loader's checks, the ablation around judging).
+AST_LOCK = threading.RLock()
+
+
+def _ast_locked(fn):
+    @functools.wraps(fn)
+    def locked(*args, **kwargs):
+        with AST_LOCK:
+            return fn(*args, **kwargs)
+
+    return locked
 
 
 class ReplyFormatError(LamarlError):
@@ -68,6 +85,7 @@ def fenced_blocks(text: str) -> list[Block]:
     return blocks
 
 
+@_ast_locked
 def extract_python(text: str, required: Sequence[str]) -> str:
     """The Python source that defines the ``required`` functions.
 
@@ -77,22 +95,18 @@ def extract_python(text: str, required: Sequence[str]) -> str:
     """
     text = strip_think(text)
     blocks = fenced_blocks(text)
-    candidates = [b for b in blocks if b.lang in PYTHON_TAGS] or [b for b in blocks if b.lang == ""]
-    if not candidates:
-        bare = _bare_code(text)
-        if bare is None:
-            raise ReplyFormatError(
-                "the reply contains no Python code; put the functions in a ```python fenced block"
-            )
-        candidates = [Block("python", bare, closed=False)]
-    parsed: list[tuple[Block, ast.Module]] = []
-    syntax: list[str] = []
-    for b in candidates:
-        try:
-            parsed.append((b, ast.parse(b.body)))
-        except SyntaxError as exc:
-            syntax.append(f"line {exc.lineno}: {exc.msg}" + (f" ({exc.text.strip()})" if exc.text else ""))
+    candidates = [b for b in blocks if b.body.strip() and b.lang in PYTHON_TAGS]
+    candidates = candidates or [b for b in blocks if b.body.strip() and b.lang == ""]
+    parsed, syntax = _parse_blocks(candidates)
     defining = [(b, t) for b, t in parsed if any(isinstance(n, ast.FunctionDef) for n in t.body)]
+    if not defining:  # no usable fence: code in the prose (e.g. a closing fence without an opening one)
+        bare = _bare_code(text)
+        if bare is None and not candidates:
+            raise ReplyFormatError("the reply contains no Python code; put the functions in a ```python fenced block")
+        if bare is not None:
+            more, more_syntax = _parse_blocks([Block("python", bare, closed=False)])
+            defining = [(b, t) for b, t in more if any(isinstance(n, ast.FunctionDef) for n in t.body)]
+            syntax += more_syntax
     if not defining:
         if syntax:
             raise ReplyFormatError("the Python code does not parse: " + "; ".join(syntax))
@@ -106,6 +120,16 @@ def extract_python(text: str, required: Sequence[str]) -> str:
             msg += "; another block does not parse: " + "; ".join(syntax)
         raise ReplyFormatError(msg)
     return source
+
+
+def _parse_blocks(blocks: list[Block]) -> tuple[list[tuple[Block, ast.Module]], list[str]]:
+    parsed, syntax = [], []
+    for b in blocks:
+        try:
+            parsed.append((b, ast.parse(b.body)))
+        except SyntaxError as exc:
+            syntax.append(f"line {exc.lineno}: {exc.msg}" + (f" ({exc.text.strip()})" if exc.text else ""))
+    return parsed, syntax
 
 
 def _bare_code(text: str) -> str | None:
@@ -126,6 +150,7 @@ def _drop_provided_imports(source: str, tree: ast.Module) -> str:
     return "\n".join(line for i, line in enumerate(lines) if i not in drop)
 
 
+@_ast_locked
 def split_functions(source: str, entry_points: Sequence[str]) -> dict[str, str]:
     """One source per entry point: the module without the *other* entry points' definitions, so shared
     helpers and constants are kept in each. When an entry point is defined twice (a draft, then the
@@ -151,6 +176,7 @@ def split_functions(source: str, entry_points: Sequence[str]) -> dict[str, str]:
     return out
 
 
+@_ast_locked
 def drop_stubs(source: str, names: Sequence[str]) -> str:
     """Remove top-level definitions of ``names`` whose body is only a docstring, ``pass`` or ``...``:
     models often copy the API stubs of the prompt, which would shadow the real APIs."""

@@ -1,0 +1,91 @@
+"""``lamarl generate``: LLM-aided function generation into a bundle directory (any OpenAI-compatible server).
+
+The bundle directory is also the run directory: ``policy.py``, ``reward.py``, ``bundle.json`` (what
+``lamarl train --functions DIR`` reads) plus ``llm/requests.jsonl`` (every request and reply),
+``llm/rounds.jsonl`` (this run's stages and repair rounds) and ``llm/cache/`` (the replies, so
+``--replay`` reruns the generation offline and identically).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from lamarl.cli.common import JsonOpt, emit_json, stderr
+
+ModelOpt = typer.Option(None, "--model", envvar="LAMARL_LLM_MODEL", help="model name (or $LAMARL_LLM_MODEL)")
+BaseUrlOpt = typer.Option(
+    None, "--base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1 (default $OPENAI_BASE_URL, else OpenAI)"
+)
+ReplayOpt = typer.Option(False, "--replay", help="answer every request from the cache (offline); a miss is an error")
+CacheDirOpt = typer.Option(None, "--cache-dir", help="reply cache (default <out>/llm/cache)")
+TimeoutOpt = typer.Option(120.0, "--timeout", min=0.1, help="seconds to wait for one reply")
+
+
+def generate(
+    task: str = typer.Option("assembly", "--task", help="task definition (lamarl.llm.tasks)"),
+    base_url: Optional[str] = BaseUrlOpt,
+    model: Optional[str] = ModelOpt,
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="bundle directory (default runs/<task>__generate__<sample>__<time>)"),
+    protocol: str = typer.Option("stages", "--protocol", help="stages (four stages + repairs) | official (the authors' two calls)"),
+    no_cot: bool = typer.Option(False, "--no-cot", help="ablation: drop the chain-of-thought questions"),
+    no_api: bool = typer.Option(False, "--no-api", help="ablation: drop the basic-API section"),
+    review: str = typer.Option("llm", "--review", help="llm | human (show functions and review, ask accept/reject/edit/repair)"),
+    max_repairs: int = typer.Option(2, "--max-repairs", min=0, max=10, help="repair rounds K"),
+    mode: Optional[str] = typer.Option(None, "--mode", help="robot | batched (default: the task's)"),
+    sample: int = typer.Option(0, "--sample", min=0, help="sample index: another value asks for a fresh sample"),
+    temperature: Optional[float] = typer.Option(None, "--temperature", help="sampling temperature (ignored by reasoning models)"),
+    replay: bool = ReplayOpt,
+    cache_dir: Optional[Path] = CacheDirOpt,
+    timeout: float = TimeoutOpt,
+    max_requests: int = typer.Option(20, "--max-requests", min=1, help="budget: live requests"),
+    max_total_tokens: Optional[int] = typer.Option(None, "--max-total-tokens", min=1, help="budget: tokens"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Generate a prior policy and a sparse reward with an LLM, check them, write a function bundle."""
+    from lamarl.llm.client import open_client
+    from lamarl.llm.pipeline import GenerationFailed, GenerationOptions, FunctionGenerator
+    from lamarl.llm.tasks import get_task
+
+    definition = get_task(task)
+    options = GenerationOptions(
+        protocol=protocol,
+        no_cot=no_cot,
+        no_api=no_api,
+        review=review,
+        max_repairs=max_repairs,
+        mode=mode,
+        sample=sample,
+        temperature=temperature,
+    )
+    out = out or Path("runs") / f"{task}__generate__{sample}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    client = open_client(
+        model or "",
+        out,
+        base_url=base_url,
+        timeout_s=timeout,
+        replay=replay,
+        cache_dir=cache_dir,
+        max_requests=max_requests,
+        max_tokens=max_total_tokens,
+    )
+    result = FunctionGenerator(client, definition, options).run(out)
+    doc = {**result.to_dict(), "budget": client.budget.usage(), "log": str(client.log_path)}
+    if json_out:
+        emit_json(doc)
+    elif result.ok:
+        verdict = result.review or {}
+        stderr.print(
+            f"[green]bundle written[/green] {result.bundle_dir} after {result.rounds} round(s); "
+            f"review: policy {verdict.get('policy_ok')}, reward {verdict.get('reward_ok')} ({verdict.get('reviewer')})"
+        )
+        stderr.print(f"next: lamarl functions check {result.bundle_dir}; lamarl train --functions {result.bundle_dir}")
+    if not result.ok:
+        raise GenerationFailed(f"{result.failure} (transcript: {result.transcript}; log: {client.log_path})")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("generate")(generate)

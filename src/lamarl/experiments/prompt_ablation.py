@@ -1,0 +1,293 @@
+"""The prompt ablation (the paper's Table II): function-generation success with the full prompt, without
+the basic APIs (1), without the CoT (2), and without both, over N trials each.
+
+Each trial is one generation (:mod:`lamarl.llm.pipeline`, ``sample`` = the trial index, so every trial is
+an independent sample with its own cache key) judged automatically by :class:`lamarl.llm.judge.Judge`:
+a trial succeeds when it produced a bundle and that bundle is behaviourally consistent with the
+reference. The paper ran the authors' protocol (one generation call, one review call), so that is the
+default here; ``protocol="stages"`` measures our pipeline with its repair loop instead.
+
+Layout of ``out_dir``: ``config.json``, ``results.jsonl`` (one line per finished trial, appended as trials
+finish; a rerun skips what it lists), ``trials/<condition>/<trial>/`` (bundle and transcript),
+``llm/requests.jsonl`` and ``llm/cache/`` (shared by all trials), ``table.md`` and ``table.json``.
+
+Generation runs in ``concurrency`` threads (the LLM calls dominate); judging runs in the calling thread,
+where the in-process call guard (SIGALRM) works.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from lamarl.errors import ConfigError
+from lamarl.llm.client import LLMClient, LLMServerError, LLMTimeout
+from lamarl.llm.parse import AST_LOCK
+from lamarl.llm.pipeline import Checker, GenerationOptions, GenerationResult, SandboxChecker, generate
+from lamarl.llm.tasks import TaskDefinition, get_task
+
+#: condition -> (no_cot, no_api), in the column order of Table II
+CONDITIONS: dict[str, tuple[bool, bool]] = {
+    "full": (False, False),
+    "no_api": (False, True),
+    "no_cot": (True, False),
+    "no_api_no_cot": (True, True),
+}
+LABELS = {
+    "full": "Full prompt",
+    "no_api": "(1) no basic APIs",
+    "no_cot": "(2) no CoT",
+    "no_api_no_cot": "(1) and (2)",
+}
+#: Table II of the paper (o1-preview, 200 trials each)
+PAPER_SUCCESS = {"full": 0.685, "no_api": 0.025, "no_cot": 0.40, "no_api_no_cot": 0.01}
+#: errors that lose one trial (it is retried by the next run); any other LLM error stops the run
+TRANSIENT_ERRORS = (LLMTimeout, LLMServerError)
+
+
+@dataclass(frozen=True)
+class AblationConfig:
+    model: str
+    trials: int = 200
+    concurrency: int = 8
+    protocol: str = "official"
+    max_repairs: int = 2
+    conditions: tuple[str, ...] = tuple(CONDITIONS)
+    temperature: float | None = None
+    task: str = "assembly"
+    price_prompt_per_mtok: float | None = None  # USD per million prompt tokens (cost column)
+    price_completion_per_mtok: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.trials < 1:
+            raise ConfigError(f"trials must be >= 1, got {self.trials}")
+        if not 1 <= self.concurrency <= 64:
+            raise ConfigError(f"concurrency must be in 1..64, got {self.concurrency}")
+        unknown = [c for c in self.conditions if c not in CONDITIONS]
+        if unknown or not self.conditions:
+            raise ConfigError(f"unknown conditions {unknown}; choose from {', '.join(CONDITIONS)}")
+        GenerationOptions(protocol=self.protocol, max_repairs=self.max_repairs)  # validates both
+
+    def identity(self) -> dict:
+        """What must not change when a run is resumed."""
+        return {"model": self.model, "protocol": self.protocol, "max_repairs": self.max_repairs,
+                "temperature": self.temperature, "task": self.task}
+
+    def max_requests(self) -> int:
+        """Upper bound of LLM calls of the whole run (the default budget)."""
+        k = self.max_repairs + 1  # asks per stage
+        per_trial = 2 * k if self.protocol == "official" else k + k * (k + 1)  # analysis; rounds x (code + reviews)
+        return self.trials * len(self.conditions) * per_trial
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for z = 1.96); (0, 1) when n = 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass
+class ConditionRow:
+    condition: str
+    label: str
+    trials: int
+    successes: int
+    success_rate: float
+    ci_low: float
+    ci_high: float
+    generated: int  # trials that produced a checked bundle
+    review_passed: int  # trials whose LLM review accepted both functions
+    prompt_tokens: int
+    completion_tokens: int
+    cost_usd: float | None
+    paper_success_rate: float | None
+
+
+@dataclass
+class AblationReport:
+    rows: list[ConditionRow]
+    config: dict
+    incomplete: int = 0  # trials lost to transient errors in this run (a rerun retries them)
+    out_dir: str = ""
+    files: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"rows": [asdict(r) for r in self.rows], "config": self.config, "incomplete": self.incomplete,
+                "out_dir": self.out_dir, "files": self.files}
+
+    def markdown(self) -> str:
+        lines = [
+            f"Prompt ablation: {self.config['model']}, protocol {self.config['protocol']}, "
+            "success judged automatically (lamarl.llm.judge); 95 % Wilson intervals.",
+            "",
+            "| case | trials | success | 95 % CI | bundles | review passed | tokens (prompt / completion) | cost (USD) | paper |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in self.rows:
+            cost = "n/a" if r.cost_usd is None else f"{r.cost_usd:.2f}"
+            paper = "" if r.paper_success_rate is None else f"{100 * r.paper_success_rate:.1f} %"
+            lines.append(
+                f"| {r.label} | {r.trials} | {100 * r.success_rate:.1f} % | {100 * r.ci_low:.1f}-{100 * r.ci_high:.1f} % | "
+                f"{r.generated} | {r.review_passed} | {r.prompt_tokens:,} / {r.completion_tokens:,} | {cost} | {paper} |"
+            )
+        if self.incomplete:
+            lines += ["", f"{self.incomplete} trial(s) lost to transient server errors; rerun the command to fill them in."]
+        return "\n".join(lines) + "\n"
+
+
+def _read_results(path: Path) -> dict[tuple[str, int], dict]:
+    done = {}
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            if not line.strip():
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a crash: that trial reruns
+                continue
+            done[(rec["condition"], int(rec["trial"]))] = rec
+    return done
+
+
+def _trial_record(condition: str, trial: int, result: GenerationResult, verdict) -> dict:
+    review = result.review or {}
+    return {
+        "condition": condition,
+        "trial": trial,
+        "generated": result.ok,
+        "failure": result.failure,
+        "review_passed": bool(review.get("policy_ok")) and bool(review.get("reward_ok")),
+        "success": bool(result.ok and verdict is not None and verdict.passed),
+        "judge": verdict.to_dict() if verdict is not None else None,
+        "rounds": result.rounds,
+        "usage": result.usage,
+        "bundle_dir": result.bundle_dir,
+    }
+
+
+def summarize(records: dict[tuple[str, int], dict], config: AblationConfig) -> list[ConditionRow]:
+    rows = []
+    for condition in config.conditions:
+        recs = [r for (c, t), r in sorted(records.items()) if c == condition and t < config.trials]
+        n = len(recs)
+        k = sum(r["success"] for r in recs)
+        lo, hi = wilson_interval(k, n)
+        pt = sum(r["usage"].get("prompt_tokens", 0) for r in recs)
+        ct = sum(r["usage"].get("completion_tokens", 0) for r in recs)
+        cost = None
+        if config.price_prompt_per_mtok is not None and config.price_completion_per_mtok is not None:
+            cost = (pt * config.price_prompt_per_mtok + ct * config.price_completion_per_mtok) / 1e6
+        rows.append(
+            ConditionRow(
+                condition=condition,
+                label=LABELS[condition],
+                trials=n,
+                successes=k,
+                success_rate=k / n if n else 0.0,
+                ci_low=lo,
+                ci_high=hi,
+                generated=sum(r["generated"] for r in recs),
+                review_passed=sum(r["review_passed"] for r in recs),
+                prompt_tokens=pt,
+                completion_tokens=ct,
+                cost_usd=cost,
+                paper_success_rate=PAPER_SUCCESS.get(condition) if config.task == "assembly" else None,
+            )
+        )
+    return rows
+
+
+def run_prompt_ablation(
+    client: LLMClient,
+    out_dir: str | Path,
+    config: AblationConfig,
+    *,
+    judge=None,
+    checker: Checker | None = None,
+    task: TaskDefinition | None = None,
+    progress: Callable[[dict], None] | None = None,
+) -> AblationReport:
+    """Run (or resume) the ablation and write ``table.md`` / ``table.json``; returns the report."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    definition = task or get_task(config.task)
+    config_path = out / "config.json"
+    if config_path.is_file():
+        previous = json.loads(config_path.read_text(encoding="utf-8"))
+        if previous.get("identity") != config.identity():
+            raise ConfigError(
+                f"{out} holds a run with {previous.get('identity')}; this run has {config.identity()}: use another --out"
+            )
+    config_path.write_text(json.dumps({"identity": config.identity(), "config": asdict(config)}, indent=2) + "\n")
+    results_path = out / "results.jsonl"
+    records = _read_results(results_path)
+    todo = [(c, t) for c in config.conditions for t in range(config.trials) if (c, t) not in records]
+    if judge is None:
+        from lamarl.llm.judge import Judge
+
+        judge = Judge(definition.reference_bundle)
+    checker = checker or SandboxChecker()
+
+    def one(condition: str, trial: int) -> GenerationResult:
+        no_cot, no_api = CONDITIONS[condition]
+        options = GenerationOptions(
+            protocol=config.protocol,
+            no_cot=no_cot,
+            no_api=no_api,
+            max_repairs=config.max_repairs,
+            sample=trial,
+            temperature=config.temperature,
+        )
+        trial_dir = out / "trials" / condition / f"{trial:04d}"
+        if trial_dir.exists():  # left by an interrupted run: start this trial afresh (replies are cached)
+            shutil.rmtree(trial_dir)
+        return generate(client, definition, trial_dir, options, checker=checker)
+
+    incomplete = 0
+    with ThreadPoolExecutor(max_workers=config.concurrency) as pool, open(results_path, "a", encoding="utf-8") as log:
+        pending: dict[Future, tuple[str, int]] = {}
+        queue = list(todo)
+        try:
+            while queue or pending:
+                while queue and len(pending) < config.concurrency:
+                    condition, trial = queue.pop(0)
+                    pending[pool.submit(one, condition, trial)] = (condition, trial)
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    condition, trial = pending.pop(future)
+                    try:
+                        result = future.result()
+                    except TRANSIENT_ERRORS:
+                        incomplete += 1
+                        continue
+                    with AST_LOCK:  # compiling the candidate parses it beside the generating threads
+                        verdict = judge.judge_bundle(result.bundle_dir) if result.ok else None
+                    record = _trial_record(condition, trial, result, verdict)
+                    records[(condition, trial)] = record
+                    log.write(json.dumps(record) + "\n")
+                    log.flush()
+                    if progress:
+                        progress(record)
+        finally:
+            for future in pending:
+                future.cancel()
+            report = _write_report(out, records, config, incomplete)
+    return report
+
+
+def _write_report(out: Path, records: dict, config: AblationConfig, incomplete: int) -> AblationReport:
+    report = AblationReport(summarize(records, config), asdict(config), incomplete, str(out))
+    report.files = {"markdown": str(out / "table.md"), "json": str(out / "table.json"), "results": str(out / "results.jsonl")}
+    (out / "table.md").write_text(report.markdown(), encoding="utf-8")
+    (out / "table.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8")
+    return report
