@@ -231,6 +231,7 @@ def render_api_section(mode: Mode = "robot") -> str:
         lines.append("")
     for cname, cdoc in CONSTANTS_DOC.items():
         shape = " ([E] array in batched mode)" if (cname == "l_cell" and mode == "batched") else ""
-        lines.append(f"{cname}: float  # {cdoc}{shape}")
+        kind = "int" if cname == "n_robots" else "float"
+        lines.append(f"{cname}: {kind}  # {cdoc}{shape}")
     lines.append("```")
     return "\n".join(lines)
