@@ -11,21 +11,20 @@ import ast
 import functools
 import json
 import re
-import threading
 from dataclasses import dataclass
 from typing import Sequence
 
 from lamarl.errors import LamarlError
+from lamarl.functions.sandbox import AST_LOCK
 
 PYTHON_TAGS = {"python", "py", "python3", "py3"}
 #: imports of what the namespace already provides (``np``, ``math``); dropped rather than rejected
 PROVIDED_IMPORTS = {("numpy", "np"), ("math", "math"), ("math", None), ("numpy", None)}
 
 
-#: CPython 3.11 races when threads build ASTs at once ("SystemError: AST constructor recursion depth
-#: mismatch", python/cpython#106905): every AST use that may run beside another thread holds this lock
-#: (here, the pipeline around the safe loader's checks, the ablation around judging).
-AST_LOCK = threading.RLock()
+# CPython 3.11 races when threads build ASTs at once ("SystemError: AST constructor recursion depth
+# mismatch", python/cpython#106905): every AST use that may run beside another thread holds AST_LOCK,
+# the lock the safe loader also takes around its own parsing and compiling.
 
 
 def _ast_locked(fn):

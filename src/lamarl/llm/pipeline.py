@@ -36,7 +36,7 @@ from lamarl.errors import ConfigError, LamarlError
 from lamarl.functions.api import ENTRY_POINTS, MODES, Mode, api_names
 from lamarl.llm import prompts
 from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, Message, prompt_hash
-from lamarl.llm.parse import AST_LOCK, ReplyFormatError, as_bool, drop_stubs, extract_json, extract_python, split_functions
+from lamarl.llm.parse import ReplyFormatError, as_bool, drop_stubs, extract_json, extract_python, split_functions
 from lamarl.llm.tasks import TaskDefinition
 
 PROTOCOLS = ("stages", "official")
@@ -223,10 +223,7 @@ class SandboxChecker:
             return self._snapshots
 
     def check(self, policy_source: str, reward_source: str, mode: Mode) -> list[Problem]:
-        with AST_LOCK:  # the loader parses the code; see AST_LOCK
-            return self._check(policy_source, reward_source, mode)
-
-    def _check(self, policy_source: str, reward_source: str, mode: Mode) -> list[Problem]:
+        """The safe loader's verdict (it takes AST_LOCK itself, only while parsing)."""
         from lamarl.functions import sandbox
 
         problems: list[Problem] = []
