@@ -37,10 +37,10 @@ def task_config(robots: int, r_avoid: float, r_sense: float, scaling: str, **ext
         raise ConfigError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
 
 
-def set_threads(device: str) -> None:
+def set_threads(device: str, threads: int = 1) -> None:
     """1 torch thread on CPU by default (the machine is shared; see the benchmarks)."""
     if device == "cpu":
-        torch.set_num_threads(1)
+        torch.set_num_threads(threads)
 
 
 def run_dir(task: str, method: str, seed: int, out: Optional[Path], root: Path = Path("runs")) -> Path:

@@ -81,13 +81,15 @@ def train(
     episode_length: int = typer.Option(200, "--episode-length", min=1),
     batch_size: int = typer.Option(512, "--batch-size", min=1),
     updates_per_episode: int = typer.Option(20, "--updates-per-episode", min=0),
+    alpha: Optional[float] = typer.Option(None, "--alpha", min=0.0, help="prior weight in the actor loss (default: preset)"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """Train a shared-parameter MADDPG policy for shape assembly; --resume continues a run."""
     from lamarl.learn.train import METHODS, Trainer, TrainConfig, config_from_run
 
-    set_threads(device)
+    set_threads(device, threads)
     if resume is not None:
         cfg = config_from_run(resume)
         if episodes is not None:
@@ -105,7 +107,7 @@ def train(
         cfg = TrainConfig(
             method=method, functions=functions, preset=preset, episodes=episodes or 3000, envs=envs, seed=seed,
             eval_every=eval_every, checkpoint_every=checkpoint_every, episode_length=episode_length,
-            batch_size=batch_size, updates_per_episode=updates_per_episode, device=device,
+            batch_size=batch_size, updates_per_episode=updates_per_episode, device=device, alpha=alpha,
         )
     except ValueError as exc:
         if isinstance(exc, ConfigError):
