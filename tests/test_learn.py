@@ -164,3 +164,21 @@ def test_eval_cli_policy_and_controller(tmp_path):
     assert [r["shape"] for r in doc["results"]] == ["R", "plus", "Avg"]
     result = runner.invoke(app, ["eval", "--controller", "meanshift", "--shapes", "R", "--steps", "5", "--json"])
     assert result.exit_code == 0 and json.loads(result.stdout)["results"][0]["shape"] == "R"
+
+
+def test_generated_function_failing_at_run_time_stops_cleanly(tmp_path):
+    """Code that passes validation (batches of 4 envs) but returns inf with 3 envs: a clear error, a checkpoint."""
+    from lamarl.functions.bundle import read_meta, resolve_bundle, write_bundle
+
+    src = resolve_bundle("paper")
+    reward = (src / "reward.py").read_text().replace(
+        "    return (in_region & no_collision & at_interior).astype(np.float64)",
+        "    if position.shape[0] == 3:\n        return position[..., 0] / 0.0\n"
+        "    return (in_region & no_collision & at_interior).astype(np.float64)",
+    )
+    bundle = write_bundle(tmp_path / "fragile", policy_source=(src / "policy.py").read_text(), reward_source=reward,
+                          meta=read_meta(src))
+    trainer = Trainer(tiny(functions=str(bundle), envs=3), tmp_path / "run")
+    with pytest.raises(TrainingError, match="failed at episode"):
+        trainer.run()
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()

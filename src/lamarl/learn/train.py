@@ -314,6 +314,19 @@ class Trainer:
         return out
 
     # ------------------------------------------------------------------ the loop
+    def _guarded_rollout(self) -> dict:
+        """A rollout; a generated function that fails at run time stops the run after a checkpoint."""
+        from lamarl.functions.sandbox import FunctionError
+
+        try:
+            return self.rollout()
+        except FunctionError as exc:
+            self.save_checkpoint()
+            raise TrainingError(
+                f"function bundle {self.cfg.functions!r} failed at episode {self.episode}: {exc}; "
+                f"checkpoint saved in {self.run_dir}"
+            ) from None
+
     def run(self) -> dict:
         cfg = self.cfg
         (self.run_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
@@ -321,7 +334,7 @@ class Trainer:
         try:
             while self.episode < cfg.episodes:
                 t0 = time.perf_counter()
-                roll = self.rollout()
+                roll = self._guarded_rollout()
                 losses = self.train_steps()
                 before = self.episode
                 self.episode += cfg.envs
