@@ -172,15 +172,13 @@ def check_bundle(
         policy, reward, meta.mode, sample_snapshots(n_states, seed, config), limits or Limits()
     )
     reasons = [str(e) for e in report.errors]
-    if policy is None:
-        reasons_ok = ["no policy.py: reward-only bundle (no prior)"]
-    else:
-        reasons_ok = []
+    if report.ok and policy is None:
+        reasons = ["no policy.py: reward-only bundle (no prior)"]
     return BundleCheck(
         ok=report.ok,
         path=str(directory),
         mode=meta.mode,
-        reasons=reasons if not report.ok else reasons_ok,
+        reasons=reasons,
         layers=list(report.layers),
         stats={"policy": report.policy_stats, "reward": report.reward_stats},
     )
