@@ -27,6 +27,7 @@ import statistics
 import time
 from typing import Callable
 
+import numpy as np
 import torch
 
 from lamarl.controllers import MeanShiftController
@@ -123,6 +124,66 @@ def fmt_rate(seconds: float, E: int, N: int) -> str:
     return f"{E * N / seconds:,.0f}"
 
 
+def per_robot_reference_step(pos, vel, act, cells, rng, r_avoid=0.1, r_sense=0.4, n_hn=6, n_hc=80, l_cell=0.06):
+    """Baseline: one env stepped the way the authors' environment is written, robot by robot (numpy).
+
+    Same physics and the same observation content as the task (contacts, walls, clip, neighbours,
+    target cell, unoccupied cells with a random subset), with a Python loop over robots.
+    """
+    n = len(pos)
+    force = act.copy()
+    for i in range(n):
+        for j in range(n):
+            if i != j:
+                d = pos[i] - pos[j]
+                dist = np.hypot(*d)
+                if 0 < dist < 0.07:
+                    force[i] += 30.0 * (0.07 - dist) * d / dist
+    for axis in range(2):
+        low, high = 0.035 - (pos[:, axis] + 2.4), 0.035 - (2.4 - pos[:, axis])
+        force[:, axis] += 100.0 * (np.maximum(low, 0) - np.maximum(high, 0)) - 5.0 * ((low > 0) | (high > 0)) * vel[:, axis]
+    vel = np.clip(vel + force * 0.1, -0.8, 0.8)
+    pos = pos + vel * 0.1
+    occupied = np.zeros(len(cells), dtype=bool)
+    for i in range(n):
+        occupied |= np.hypot(*(cells - pos[i]).T) < r_avoid
+    obs = np.zeros((n, 6 + 4 * n_hn + 2 * n_hc))
+    for i in range(n):
+        rel = pos - pos[i]
+        dist = np.hypot(*rel.T)
+        dist[i] = np.inf
+        nbrs = [j for j in np.argsort(dist)[:n_hn] if dist[j] < r_sense]
+        obs[i, :2], obs[i, 2:4] = pos[i], vel[i]
+        for k, j in enumerate(nbrs):
+            obs[i, 4 + 4 * k : 8 + 4 * k] = [*rel[j], *(vel[j] - vel[i])]
+        d_cell = np.hypot(*(cells - pos[i]).T)
+        near = int(np.argmin(d_cell))
+        base = 4 + 4 * n_hn
+        if d_cell[near] >= np.sqrt(2) / 2 * l_cell:
+            obs[i, base : base + 2] = cells[near] - pos[i]
+        free = np.flatnonzero((d_cell < r_sense) & ~occupied)
+        if len(free) > n_hc:
+            free = rng.choice(free, n_hc, replace=False)
+        obs[i, base + 2 : base + 2 + 2 * len(free)] = (cells[free] - pos[i]).ravel()
+    return pos, vel, obs
+
+
+def bench_reference(repeats: int, steps: int = 50) -> float:
+    """Seconds per step of the per-robot baseline (N = 30, one env, letter R)."""
+    task = AssemblyTask(AssemblyConfig(shapes="R"), n_envs=1)
+    task.reset(seed=0)
+    rng = np.random.default_rng(0)
+    pos, vel = task.pos[0].double().numpy(), task.vel[0].double().numpy()
+    cells = task.cells[0][task.cell_valid[0]].double().numpy()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            pos, vel, _ = per_robot_reference_step(pos, vel, rng.uniform(-1, 1, (30, 2)), cells, rng)
+        times.append((time.perf_counter() - t0) / steps)
+    return statistics.median(times)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="short run: 3 repeats of ~0.15 s each")
@@ -170,6 +231,16 @@ def main(argv: list[str] | None = None) -> None:
         s = bench_meanshift(E, 30, device, **kw)
         results[("meanshift", 30, E)] = s
         print(f"| Mean-shift + task.step | 30 | {E} | {fmt_rate(s, E, 30)} | {s * 1e3:.2f} |", flush=True)
+
+    ref = bench_reference(repeats, steps=20 if args.quick else 100)
+    print("\nBaseline measured in this run: the same step written robot by robot in numpy (the authors' "
+          f"structure), N = 30, 1 env: {fmt_rate(ref, 1, 30)} robot-steps/s ({ref * 1e3:.2f} ms/step).")
+    print("| N = 30 | n_envs | task.step speed-up over the per-robot baseline |")
+    print("|---|---:|---:|")
+    for E in N_ENVS:
+        if ("task", 30, E) in results:
+            ratio = (E / results[("task", 30, E)]) / (1 / ref)
+            print(f"| task.step with obs | {E} | {ratio:.1f}x |")
 
     print("\nms/step at n_envs=1, N=30: "
           f"physics {results[('physics', 30, 1)] * 1e3:.3f} ms, "
