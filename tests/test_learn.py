@@ -50,11 +50,12 @@ def test_buffer_samples_only_filled_rows():
     assert len(buf) == 100
 
 
-def test_prior_regulariser_pulls_the_actor_to_the_prior():
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_prior_regulariser_pulls_the_actor_to_the_prior(precision):
     torch.manual_seed(0)
     n = 256
     batch = Batch(torch.randn(n, 8), torch.zeros(n, 2), torch.full((n, 2), 0.7), torch.zeros(n), torch.randn(n, 8), torch.zeros(n))
-    with_prior = MADDPG(8, alpha=10.0, lr_actor=1e-3)
+    with_prior = MADDPG(8, alpha=10.0, lr_actor=1e-3, precision=precision)
     gap = lambda m: (m.actor(batch.obs) - batch.prior).pow(2).sum(-1).mean().item()
     before = gap(with_prior)
     for _ in range(50):

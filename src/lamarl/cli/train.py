@@ -83,6 +83,7 @@ def train(
     updates_per_episode: int = typer.Option(20, "--updates-per-episode", min=0),
     alpha: Optional[float] = typer.Option(None, "--alpha", min=0.0, help="prior weight in the actor loss (default: preset)"),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    precision: str = typer.Option("fp32", "--precision", help="fp32 | bf16 (autocast matmuls in updates: faster)"),
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
 ) -> None:
@@ -108,6 +109,7 @@ def train(
             method=method, functions=functions, preset=preset, episodes=episodes or 3000, envs=envs, seed=seed,
             eval_every=eval_every, checkpoint_every=checkpoint_every, episode_length=episode_length,
             batch_size=batch_size, updates_per_episode=updates_per_episode, device=device, alpha=alpha,
+            precision=precision,
         )
     except ValueError as exc:
         if isinstance(exc, ConfigError):

@@ -49,6 +49,7 @@ class MADDPG:
         tau: float = 0.01,
         alpha: float = 0.0,
         prior_mask: bool = False,
+        precision: str = "fp32",
         device: str | torch.device = "cpu",
     ) -> None:
         self.device = torch.device(device)
@@ -59,21 +60,32 @@ class MADDPG:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr_critic)
         self.gamma, self.tau, self.alpha, self.prior_mask = gamma, tau, alpha, prior_mask
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        # bf16: matmuls under autocast (weights, optimiser state and losses stay fp32); ~1.6x faster
+        # updates on CPUs with AVX512-BF16 / AMX, at the cost of bit-compatibility with fp32 runs
+        self.precision = precision
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     def update(self, batch: Batch) -> UpdateStats:
         # critic: y = r + gamma (1 - done) Q'(s', mu'(s'))
-        with torch.no_grad():
-            next_q = self.target_critic(batch.next_obs, self.target_actor(batch.next_obs))
+        with torch.no_grad(), self._autocast():
+            next_q = self.target_critic(batch.next_obs, self.target_actor(batch.next_obs)).float()
             target = batch.reward + self.gamma * (1.0 - batch.done) * next_q
-        critic_loss = nn.functional.mse_loss(self.critic(batch.obs, batch.act), target)
+        with self._autocast():
+            q_taken = self.critic(batch.obs, batch.act).float()
+        critic_loss = nn.functional.mse_loss(q_taken, target)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
         # actor: maximise Q - alpha ||a - a_prior||^2, with the freshly updated critic
         self.critic.requires_grad_(False)  # the actor step needs dQ/da only, not critic weight gradients
-        action = self.actor(batch.obs)
-        q = self.critic(batch.obs, action)
+        with self._autocast():
+            action = self.actor(batch.obs).float()
+            q = self.critic(batch.obs, action).float()
         prior_loss = torch.zeros((), device=self.device)
         if self.alpha > 0:
             sq = (action - batch.prior).pow(2).sum(-1)

@@ -66,6 +66,7 @@ class TrainConfig(BaseModel):
     updates_per_episode: int = Field(20, ge=0)
     buffer_rows: int = Field(600_000, ge=1)
     obs_layout: Literal["paper", "official"] | None = None
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = 0
     device: str = "cpu"
     eval_every: int = Field(100, ge=1, description="evaluate every this many episodes")
@@ -139,7 +140,8 @@ class Trainer:
         obs_dim = cfg.task.obs_dim
         self.learner = MADDPG(
             obs_dim, 2, hidden=cfg.hidden, layers=cfg.layers, lr_actor=cfg.lr_actor, lr_critic=cfg.lr_critic,
-            gamma=cfg.gamma, tau=cfg.tau, alpha=cfg.alpha, prior_mask=cfg.prior_mask, device=cfg.device,
+            gamma=cfg.gamma, tau=cfg.tau, alpha=cfg.alpha, prior_mask=cfg.prior_mask, precision=cfg.precision,
+            device=cfg.device,
         )
         self.buffer = ReplayBuffer(cfg.buffer_rows, obs_dim, 2, device=cfg.device)
         self.generator = torch.Generator(device=cfg.device)
