@@ -11,7 +11,7 @@ import typer
 from lamarl.cli.common import JsonOpt, emit_json, stderr
 from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
 
-experiment_app = typer.Typer(help="The paper's experiments (prompt-ablation: Table II).", no_args_is_help=True)
+experiment_app = typer.Typer(help="The paper's experiments (compare: Table I; prompt-ablation: Table II).", no_args_is_help=True)
 
 
 @experiment_app.command("prompt-ablation")
@@ -69,6 +69,40 @@ def prompt_ablation(
     else:
         typer.echo(report.markdown())
         stderr.print(f"tables: {report.files['markdown']}, {report.files['json']}")
+
+
+@experiment_app.command("compare")
+def compare_methods(
+    methods: str = typer.Option("meanshift,shipped,prior", "--methods",
+                                help="comma list: meanshift, rule, random, prior, shipped, a run dir or a policy file"),
+    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
+    steps: int = typer.Option(300, "--steps", min=1),
+    seed: int = typer.Option(0, "--seed"),
+    envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="directory for table.md / table.json"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Table I side by side: each method on each shape (fixed pose), next to the paper's numbers."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from lamarl.experiments.compare import compare, write_report
+    from lamarl.shapes import parse_shape_list
+
+    names = parse_shape_list(shapes)
+    method_list = [m.strip() for m in methods.split(",") if m.strip()]
+    directory = out or Path("runs") / f"assembly__compare__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    command = f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --steps {steps} --seed {seed} --envs {envs}"
+    with Progress(TextColumn("[bold]compare"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  TextColumn("{task.fields[what]}"), console=stderr) as bar:
+        job = bar.add_task("compare", total=len(names) * len(method_list), what="")
+        table = compare(method_list, names, steps=steps, seed=seed, n_envs=envs,
+                        progress=lambda m, s: bar.update(job, advance=1, what=f"{m} {s}"))
+    md, js = write_report(table, directory, command)
+    if json_out:
+        emit_json({"command": command, "table_md": str(md), "table_json": str(js),
+                   "avg": {m: rs[-1].to_dict() for m, rs in table.items()}})
+    else:
+        typer.echo(md.read_text())
 
 
 def register(app: typer.Typer) -> None:

@@ -1,0 +1,120 @@
+"""Table I side by side: several methods x shapes, next to the numbers the paper reports.
+
+A method is ``meanshift``, ``rule``, ``random``, ``prior`` (the bundle's prior policy alone), or a
+trained policy: ``shipped``, a run directory or a policy file. Every method runs the same protocol
+(:func:`lamarl.evaluate.evaluate_shapes`: fixed pose, ``steps`` steps, mean (std) over the steps).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable
+
+from lamarl.evaluate import ShapeResult, average_row, evaluate_shapes
+
+#: The paper's Table I: M1 and M2, mean (std) over 300 steps, 30 robots. "Avg" is over all 26 letters.
+#: Its M2 is on a normalised scale (see lamarl.metrics); compare M2 trends, not values.
+PAPER_TABLE_I = {
+    "LAMARL": {
+        "R": ((0.55, 0.07), (0.12, 0.10)), "L": ((0.61, 0.10), (0.12, 0.10)), "plus": ((0.54, 0.08), (0.14, 0.09)),
+        "B": ((0.54, 0.06), (0.12, 0.07)), "O": ((0.54, 0.10), (0.12, 0.07)), "T": ((0.59, 0.06), (0.10, 0.08)),
+        "Avg": ((0.5837, 0.07), (0.1189, 0.08)),
+    },
+    "Mean-shift": {
+        "R": ((0.55, 0.06), (0.12, 0.08)), "L": ((0.63, 0.10), (0.10, 0.09)), "plus": ((0.55, 0.09), (0.13, 0.13)),
+        "B": ((0.53, 0.06), (0.13, 0.08)), "O": ((0.52, 0.07), (0.13, 0.07)), "T": ((0.60, 0.07), (0.09, 0.08)),
+        "Avg": ((0.5815, 0.07), (0.1211, 0.08)),
+    },
+    "MDR": {
+        "R": ((0.54, 0.06), (0.13, 0.10)), "L": ((0.55, 0.10), (0.15, 0.11)), "plus": ((0.48, 0.06), (0.19, 0.09)),
+        "B": ((0.52, 0.07), (0.15, 0.11)), "O": ((0.53, 0.09), (0.13, 0.12)), "T": ((0.57, 0.07), (0.15, 0.08)),
+        "Avg": ((0.5634, 0.07), (0.1533, 0.09)),
+    },
+    "AIRL": {
+        "R": ((0.53, 0.07), (0.17, 0.09)), "L": ((0.53, 0.12), (0.20, 0.13)), "plus": ((0.49, 0.09), (0.20, 0.12)),
+        "B": ((0.50, 0.08), (0.18, 0.10)), "O": ((0.53, 0.12), (0.13, 0.09)), "T": ((0.54, 0.07), (0.18, 0.09)),
+        "Avg": ((0.5411, 0.08), (0.1821, 0.10)),
+    },
+}
+
+
+def method_controller(method: str, bundle_name: str = "paper") -> tuple[Callable, object | None]:
+    """(make_controller(task), task config or None for the default) for a method name."""
+    from lamarl.controllers import CONTROLLERS, make_controller
+    from lamarl.learn.policy import ActorController, load_policy_file, resolve_policy
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    if method in CONTROLLERS:
+        bundle = None
+        if method == "prior":
+            from lamarl.functions.bundle import load_bundle
+
+            bundle = load_bundle(bundle_name)
+        controller = make_controller(method, bundle)
+        return (lambda task: controller), None
+    actor, header = load_policy_file(resolve_policy(method))
+    controller = ActorController(actor)
+    return (lambda task: controller), AssemblyConfig.model_validate(header["task"])
+
+
+def compare(
+    methods: list[str],
+    shapes: list[str],
+    *,
+    steps: int = 300,
+    seed: int = 0,
+    n_envs: int = 1,
+    device: str = "cpu",
+    progress: Callable[[str, str], None] | None = None,
+) -> dict[str, list[ShapeResult]]:
+    """Evaluate every method on every shape; each list ends with the ``Avg`` row."""
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    table: dict[str, list[ShapeResult]] = {}
+    for method in methods:
+        make, config = method_controller(method)
+        config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
+        results, _ = evaluate_shapes(
+            make, shapes, config, steps=steps, seed=seed, n_envs=n_envs, device=device,
+            progress=(lambda shape, m=method: progress(m, shape)) if progress else None,
+        )
+        table[method] = results + ([average_row(results)] if len(results) > 1 else [])
+    return table
+
+
+def to_markdown(table: dict[str, list[ShapeResult]], command: str) -> str:
+    """M1, M2 (paper definition), collisions per method, then the paper's Table I for reference."""
+    methods = list(table)
+    shapes = [r.shape for r in table[methods[0]]]
+    lines = [f"Produced by `{command}`.", "", "Ours: M1 and M2 mean (std) over the steps; collisions = colliding pairs summed over the steps.", ""]
+    for title, cell in (
+        ("M1 coverage", lambda r: f"{r.m1_mean:.3f} ({r.m1_std:.3f})"),
+        ("M2 uniformity (variance of Voronoi counts)", lambda r: f"{r.m2_mean:.1f} ({r.m2_std:.1f})"),
+        ("M2 normalised", lambda r: f"{r.m2n_mean:.3f} ({r.m2n_std:.3f})"),
+        ("colliding pairs", lambda r: str(r.collisions)),
+    ):
+        lines += [f"### {title}", "", "| shape | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+        for i, shape in enumerate(shapes):
+            lines.append(f"| {shape} | " + " | ".join(cell(table[m][i]) for m in methods) + " |")
+        lines.append("")
+    paper_methods = list(PAPER_TABLE_I)
+    lines += ["### The paper's Table I (M1 / M2, mean (std); its Avg is over the 26 letters)", "",
+              "| shape | " + " | ".join(paper_methods) + " |", "|---" * (len(paper_methods) + 1) + "|"]
+    for shape in PAPER_TABLE_I["LAMARL"]:
+        cells = []
+        for m in paper_methods:
+            (m1, s1), (m2, s2) = PAPER_TABLE_I[m][shape]
+            cells.append(f"{m1} ({s1}) / {m2} ({s2})")
+        lines.append(f"| {shape} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(table: dict[str, list[ShapeResult]], directory: Path, command: str) -> tuple[Path, Path]:
+    directory.mkdir(parents=True, exist_ok=True)
+    md = directory / "table.md"
+    md.write_text(to_markdown(table, command))
+    js = directory / "table.json"
+    js.write_text(json.dumps({"command": command, "results": {m: [r.to_dict() for r in rs] for m, rs in table.items()},
+                              "paper_table_i": PAPER_TABLE_I}, indent=2))
+    return md, js

@@ -1,0 +1,30 @@
+"""`lamarl experiment compare`: every method through one protocol, next to the paper's Table I."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from lamarl.cli import app
+from lamarl.experiments.compare import PAPER_TABLE_I, compare
+
+
+def test_compare_runs_every_method_with_the_same_protocol():
+    table = compare(["meanshift", "random"], ["R", "O"], steps=8)
+    assert list(table) == ["meanshift", "random"]
+    assert [r.shape for r in table["meanshift"]] == ["R", "O", "Avg"]
+    avg = table["meanshift"][-1]
+    assert abs(avg.m1_mean - (table["meanshift"][0].m1_mean + table["meanshift"][1].m1_mean) / 2) < 1e-12
+
+
+def test_compare_cli_writes_tables(tmp_path):
+    result = CliRunner().invoke(app, ["experiment", "compare", "--methods", "rule,prior", "--shapes", "plus",
+                                      "--steps", "5", "-o", str(tmp_path), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert set(doc["avg"]) == {"rule", "prior"}
+    text = (tmp_path / "table.md").read_text()
+    assert text.startswith("Produced by `lamarl experiment compare --methods rule,prior")
+    assert "0.5837 (0.07)" in text  # the paper's LAMARL Avg M1 is printed for reference
+    assert json.loads((tmp_path / "table.json").read_text())["paper_table_i"]["AIRL"]["T"] == [list(x) for x in PAPER_TABLE_I["AIRL"]["T"]]
