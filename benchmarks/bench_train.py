@@ -19,9 +19,9 @@ import torch
 from lamarl.learn.train import Trainer, TrainConfig
 
 
-def one_iteration(envs: int, preset: str, repeats: int) -> dict:
+def one_iteration(envs: int, preset: str, repeats: int, precision: str = "fp32") -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = TrainConfig(preset=preset, episodes=10_000, envs=envs, seed=0)
+        cfg = TrainConfig(preset=preset, episodes=10_000, envs=envs, seed=0, precision=precision)
         trainer = Trainer(cfg, Path(tmp))
         trainer.rollout()  # fill the buffer past one batch, warm up
         per_episode, parts = [], []
@@ -33,7 +33,7 @@ def one_iteration(envs: int, preset: str, repeats: int) -> dict:
             per_episode.append((time.perf_counter() - t0) / envs)
             parts.append({k: (trainer.timing[k] - before[k]) / envs for k in ("simulation", "functions", "policy", "updates")})
     split = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
-    return {"envs": envs, "seconds_per_episode": statistics.median(per_episode), **split}
+    return {"envs": envs, "precision": precision, "seconds_per_episode": statistics.median(per_episode), **split}
 
 
 def main() -> None:
@@ -46,12 +46,13 @@ def main() -> None:
     repeats = 2 if args.quick else 5
     configs = (1, 8) if args.quick else (1, 8, 32)
     rows = [one_iteration(e, args.preset, repeats) for e in configs]
+    rows.append(one_iteration(configs[-1], args.preset, repeats, precision="bf16"))
     base = rows[0]["seconds_per_episode"]
     print(f"torch threads: {args.threads}, preset: {args.preset}, medians of {repeats} iterations\n")
-    print("| envs | s / episode | x vs 1 env | simulation | functions | policy | updates | 3000 episodes (min) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| envs | updates | s / episode | x vs 1 env | simulation | functions | policy | updates | 3000 episodes (min) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['envs']} | {r['seconds_per_episode']:.3f} | {base / r['seconds_per_episode']:.2f} | "
+        print(f"| {r['envs']} | {r['precision']} | {r['seconds_per_episode']:.3f} | {base / r['seconds_per_episode']:.2f} | "
               f"{r['simulation']:.3f} | {r['functions']:.3f} | {r['policy']:.3f} | {r['updates']:.3f} | "
               f"{3000 * r['seconds_per_episode'] / 60:.1f} |")
 
