@@ -55,7 +55,10 @@ class ShapeResult:
         return asdict(self)
 
 
-def rollout(task: AssemblyTask, controller: Controller, steps: int, record: bool = False) -> Rollout:
+def rollout(
+    task: AssemblyTask, controller: Controller, steps: int, record: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> Rollout:
     """Run ``steps`` steps from the task's current state, recording metrics after every step."""
     cov, uni, unin, col, rew, shp = [], [], [], [], [], []
     pos_log = [task.pos.clone()] if record else None
@@ -77,6 +80,8 @@ def rollout(task: AssemblyTask, controller: Controller, steps: int, record: bool
             if record:
                 pos_log.append(task.pos.clone())
                 vel_log.append(task.vel.clone())
+            if progress:
+                progress(1)
     return Rollout(
         coverage=torch.stack(cov),
         uniformity=torch.stack(uni),
@@ -175,6 +180,7 @@ def evaluate_sequence(
     device: str = "cpu",
     reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
     record: bool = False,
+    progress: Callable[[int], None] | None = None,
 ) -> tuple[list[ShapeResult], Rollout, AssemblyTask]:
     """The paper's Fig. 5: one swarm assembles ``shapes`` in turn, switching every ``steps_per_shape``."""
     cfg = config.model_copy(update={"shapes": tuple(shapes), "switch_every": steps_per_shape, "max_steps": None})
@@ -183,7 +189,7 @@ def evaluate_sequence(
     task.set_target(0, 0.0, (0.0, 0.0))
     task.perception = task.perceive()
     controller = make_controller(task)
-    run = rollout(task, controller, steps_per_shape * len(shapes), record=record)
+    run = rollout(task, controller, steps_per_shape * len(shapes), record=record, progress=progress)
     # metrics of step t belong to the shape targeted during that step (before a switch at its end)
     t = torch.arange(run.coverage.shape[0], device=run.coverage.device)
     segment = (t // steps_per_shape).unsqueeze(1).expand_as(run.coverage)

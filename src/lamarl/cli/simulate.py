@@ -8,6 +8,7 @@ from typing import List, Optional
 
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from lamarl.cli.common import (
     DeviceOpt, JsonOpt, RAvoidOpt, RobotsOpt, RSenseOpt, ScalingOpt, SeedOpt, emit_json, markdown_table,
@@ -32,10 +33,14 @@ def run_sequence(
     elif controller_name == "prior":
         raise ConfigError("--controller prior needs --functions BUNDLE (a bundled name or a directory)")
     controller = make_controller(controller_name, bundle)
-    results, run, task = evaluate_sequence(
-        lambda task: controller, shapes, config, steps_per_shape=steps, seed=seed, n_envs=envs, device=device,
-        reward_fn=bundle.reward if bundle is not None else None, record=record,
-    )
+    with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
+                  TimeRemainingColumn(), console=stderr, transient=True) as bar:
+        job = bar.add_task("simulate", total=steps * len(shapes))
+        results, run, task = evaluate_sequence(
+            lambda task: controller, shapes, config, steps_per_shape=steps, seed=seed, n_envs=envs, device=device,
+            reward_fn=bundle.reward if bundle is not None else None, record=record,
+            progress=lambda n: bar.advance(job, n),
+        )
     return results, run, task
 
 
