@@ -28,3 +28,19 @@ def test_compare_cli_writes_tables(tmp_path):
     assert text.startswith("Produced by `lamarl experiment compare --methods rule,prior")
     assert "0.5837 (0.07)" in text  # the paper's LAMARL Avg M1 is printed for reference
     assert json.loads((tmp_path / "table.json").read_text())["paper_table_i"]["AIRL"]["T"] == [list(x) for x in PAPER_TABLE_I["AIRL"]["T"]]
+
+
+def test_curves_cli_plots_several_runs(tmp_path):
+    from lamarl.learn.train import Trainer, TrainConfig
+
+    tiny = dict(episodes=4, envs=2, episode_length=10, batch_size=32, updates_per_episode=1, eval_every=2,
+                eval_steps=5, eval_shapes=("O",), buffer_rows=2000)
+    Trainer(TrainConfig(**tiny), tmp_path / "with").run()
+    Trainer(TrainConfig(method="no-prior", **tiny), tmp_path / "without").run()
+    out = tmp_path / "curves.png"
+    result = CliRunner().invoke(app, ["experiment", "curves", str(tmp_path / "with"), str(tmp_path / "without"),
+                                      "--labels", "prior,no prior", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.stat().st_size > 1000
+    bad = CliRunner().invoke(app, ["experiment", "curves", str(tmp_path), "-o", str(out)])
+    assert bad.exit_code != 0

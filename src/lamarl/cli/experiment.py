@@ -105,5 +105,36 @@ def compare_methods(
         typer.echo(md.read_text())
 
 
+@experiment_app.command("curves")
+def curves(
+    runs: list[Path] = typer.Argument(..., help="training run directories (each with eval.csv)"),
+    out: Path = typer.Option(..., "-o", "--out", help="output PNG"),
+    labels: Optional[str] = typer.Option(None, "--labels", help="comma list of names, one per run"),
+) -> None:
+    """Learning curves of several runs on one figure (e.g. with / without the prior: the paper's Fig. 6)."""
+    import csv
+
+    from lamarl.errors import ConfigError
+    from lamarl.viz import plot_curves
+
+    names = [x.strip() for x in labels.split(",")] if labels else [r.name for r in runs]
+    if len(names) != len(runs):
+        raise ConfigError(f"--labels names {len(names)} runs but {len(runs)} were given")
+    panels: dict[str, dict[str, list[float]]] = {"mean M1 over eval shapes": {}, "colliding pairs (mean over eval shapes)": {}}
+    xs: list[float] = []
+    for run, name in zip(runs, names):
+        path = run / "eval.csv"
+        if not path.is_file():
+            raise ConfigError(f"{str(run)!r} has no eval.csv (not a training run, or no evaluation yet)")
+        with open(path) as fh:
+            rows = list(csv.DictReader(fh))
+        episodes = [float(r["episode"]) for r in rows]
+        xs = episodes if len(episodes) > len(xs) else xs
+        panels["mean M1 over eval shapes"][name] = [float(r["mean/m1"]) for r in rows]
+        panels["colliding pairs (mean over eval shapes)"][name] = [float(r["mean/collisions"]) for r in rows]
+    plot_curves(xs, panels, out, "training episode")
+    typer.echo(f"wrote {out}")
+
+
 def register(app: typer.Typer) -> None:
     app.add_typer(experiment_app, name="experiment")
