@@ -15,7 +15,11 @@ import torch
 from lamarl.errors import LamarlError
 from lamarl.learn.networks import Actor
 
-SHIPPED_POLICY = Path(__file__).resolve().parent.parent / "policies" / "lamarl_paper.pt"
+POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
+SHIPPED_POLICY = POLICY_DIR / "lamarl_paper.pt"
+#: Policies trained for this package: ``shipped`` (LAMARL with the ``paper`` bundle) and
+#: ``shipped-authors`` (the ``authors`` bundle: the paper's prior with the MDR reward their code trains on).
+SHIPPED = {"shipped": SHIPPED_POLICY, "shipped-authors": POLICY_DIR / "lamarl_authors.pt"}
 
 
 class PolicyError(LamarlError):
@@ -57,11 +61,11 @@ def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
 
 
 def resolve_policy(ref: str) -> Path:
-    """``shipped``, a run directory (its ``policy.pt``), or a policy file."""
-    if ref == "shipped":
-        if not SHIPPED_POLICY.is_file():
-            raise PolicyError("this installation has no shipped policy (lamarl/policies/lamarl_paper.pt missing)")
-        return SHIPPED_POLICY
+    """``shipped`` / ``shipped-authors``, a run directory (its ``policy.pt``), or a policy file."""
+    if ref in SHIPPED:
+        if not SHIPPED[ref].is_file():
+            raise PolicyError(f"this installation has no {ref} policy ({SHIPPED[ref].name} missing)")
+        return SHIPPED[ref]
     path = Path(ref)
     if path.is_dir():
         if (path / "policy.pt").is_file():
