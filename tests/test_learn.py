@@ -183,3 +183,10 @@ def test_generated_function_failing_at_run_time_stops_cleanly(tmp_path):
     with pytest.raises(TrainingError, match="failed at episode"):
         trainer.run()
     assert (tmp_path / "run" / "checkpoint.pt").is_file()
+
+
+@pytest.mark.parametrize("name", ["shipped", "shipped-authors"])
+def test_shipped_policies_load_and_evaluate(name):
+    result = runner.invoke(app, ["eval", name, "--shapes", "O", "--steps", "5", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["results"][0]["shape"] == "O"
