@@ -40,6 +40,10 @@ def render_region(region, path: str | Path, r_avoid: float | None = None, n_robo
         title += f"\nmax robots at r_avoid={r_avoid:g}: {region.max_robots(r_avoid)}"
     ax.set_title(title, fontsize=8)
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     fig.savefig(path)
     plt.close(fig)
@@ -84,10 +88,7 @@ def plot_trajectories(
     fig.colorbar(sm, ax=axes[0].tolist(), shrink=0.8, label="speed (m/s)")
     if title:
         fig.suptitle(title, fontsize=10)
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def animate(
@@ -145,7 +146,4 @@ def plot_curves(xs: Sequence[float], panels: dict[str, dict[str, Sequence[float]
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
