@@ -93,7 +93,7 @@ def test_training_is_deterministic(tmp_path):
     assert strip(read_csv(tmp_path / "a" / "progress.csv")) == strip(read_csv(tmp_path / "b" / "progress.csv"))
     assert a["final_eval"] != c["final_eval"]
     actor, header = load_policy_file(tmp_path / "a" / "policy.pt")
-    assert header["method"] == "lamarl" and actor.obs_dim == 190
+    assert header["method"] == "lamarl" and actor.obs_dim == 192  # default preset: official
     for name in ("config.json", "progress.csv", "eval.csv", "checkpoint.pt", "summary.json"):
         assert (tmp_path / "a" / name).is_file()
 

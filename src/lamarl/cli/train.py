@@ -70,7 +70,7 @@ def write_learning_curves(directory: Path) -> Optional[Path]:
 def train(
     method: str = typer.Option("lamarl", "--method", help="lamarl (prior + bundle reward) | no-prior | mdr"),
     functions: Optional[str] = typer.Option(None, "--functions", help="function bundle (default: paper; mdr for --method mdr)"),
-    preset: str = typer.Option("paper", "--preset", help="paper (values stated in the paper) | official (authors' code)"),
+    preset: str = typer.Option("official", "--preset", help="official (authors' code; default, it trained the shipped policies) | paper (values stated in the paper)"),
     episodes: Optional[int] = typer.Option(None, "--episodes", help="training episodes (default 3000)"),
     envs: int = typer.Option(8, "--envs", min=1, help="parallel environments"),
     seed: int = SeedOpt,

@@ -46,7 +46,7 @@ class TrainConfig(BaseModel):
 
     method: Method = "lamarl"
     functions: str | None = Field(None, description="bundle: reward (and prior); default paper, or mdr for mdr")
-    preset: Preset = "paper"
+    preset: Preset = "official"
     episodes: int = Field(3000, ge=1, description="training episodes (one swarm x episode_length steps)")
     episode_length: int = Field(200, ge=1)
     envs: int = Field(8, ge=1, description="environments simulated in parallel")
