@@ -10,7 +10,7 @@ import torch
 from typer.testing import CliRunner
 
 from lamarl.cli import app
-from lamarl.functions.api import BatchedAPI, RobotAPI, api_names, render_api_section, snapshot_from_task
+from lamarl.functions.api import BatchedAPI, RobotAPI, api_names, render_api_section
 from lamarl.functions.bundle import (
     BundleError, check_bundle, copy_bundle, load_bundle, read_meta, resolve_bundle, sample_snapshots, write_bundle,
 )

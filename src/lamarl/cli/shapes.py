@@ -42,7 +42,7 @@ def list_shapes(
         emit_json({"shapes": infos})
         return
     table = Table(title=f"built-in shapes (scaling={scaling}, r_avoid={r_avoid:g} m)")
-    for col in ("shape", "n_cell", "l_cell (m)", "area (m²)", f"max robots", "Mean-shift r_avoid"):
+    for col in ("shape", "n_cell", "l_cell (m)", "area (m²)", "max robots", "Mean-shift r_avoid"):
         table.add_column(col, justify="right")
     for i in infos:
         table.add_row(i["shape"], str(i["n_cell"]), f"{i['l_cell']:.4f}", f"{i['area']:.3f}", str(i["max_robots"]),
