@@ -149,9 +149,10 @@ def test_cli_errors_are_one_line(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 2
     assert result.stderr.strip() == "error: unknown method 'ppo'; choose one of lamarl, no-prior, mdr"
-    result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--functions", str(tmp_path / "nope")],
-                            capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--functions", str(tmp_path / "nope"),
+                             "--out", str(tmp_path / "never")], capture_output=True, text=True)
     assert result.returncode == 2 and "no function bundle" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "never").exists()  # a refused run leaves no empty run directory behind
     result = subprocess.run([sys.executable, "-m", "lamarl", "eval", str(tmp_path / "nothing.pt"), "--shapes", "R"],
                             capture_output=True, text=True)
     assert result.returncode == 2 and "does not exist" in result.stderr

@@ -43,10 +43,11 @@ def set_threads(device: str, threads: int = 1) -> None:
         torch.set_num_threads(threads)
 
 
-def run_dir(task: str, method: str, seed: int, out: Optional[Path], root: Path = Path("runs")) -> Path:
-    """``runs/<task>__<method>__<seed>__<time>/`` unless ``out`` names one."""
+def run_dir(task: str, method: str, seed: int, out: Optional[Path], root: Path = Path("runs"), create: bool = True) -> Path:
+    """``runs/<task>__<method>__<seed>__<time>/`` unless ``out`` names one (created unless ``create=False``)."""
     path = out or root / f"{task}__{method}__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-    path.mkdir(parents=True, exist_ok=True)
+    if create:
+        path.mkdir(parents=True, exist_ok=True)
     return path
 
 

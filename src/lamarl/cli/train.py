@@ -116,7 +116,7 @@ def train(
             raise
         first = exc.errors()[0]
         raise ConfigError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
-    directory = run_dir("assembly", method, seed, out)
+    directory = run_dir("assembly", method, seed, out, create=False)  # the trainer creates it once inputs are valid
     trainer = Trainer(cfg, directory)
     stderr.print(f"training {method} ({preset} preset, bundle {cfg.functions}) -> {directory}")
     _run(trainer, json_out)

@@ -128,12 +128,12 @@ class Trainer:
         from lamarl.functions.bundle import load_bundle
 
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         if cfg.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("--device cuda requested but CUDA is not available")
         self.bundle = load_bundle(cfg.functions)
         if cfg.method == "lamarl" and not self.bundle.has_prior:
             raise ConfigError(f"method 'lamarl' needs a bundle with a prior policy; {self.bundle.describe()} has none")
+        self.run_dir.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be valid
         self.reward_model = reward_model
         torch.manual_seed(cfg.seed)  # network initialisation only; all sampling uses explicit generators
         self.task = AssemblyTask(cfg.task, n_envs=cfg.envs, device=cfg.device)
