@@ -119,28 +119,25 @@ def _model_error(exc: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def parse_analysis(text: str) -> ConstraintAnalysis:
-    data = extract_json(text, ("basic_skills", "key_sub_goals"))
+def _parse_model(text: str, keys: tuple[str, ...], model: type[BaseModel], what: str):
+    """The reply's JSON block (holding ``keys``) validated as ``model``; a mismatch is a format error."""
+    data = extract_json(text, keys)
     try:
-        return ConstraintAnalysis.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
-        raise ReplyFormatError(f"the analysis JSON does not match the requested form ({_model_error(exc)})") from None
+        raise ReplyFormatError(f"the {what} does not match the requested form ({_model_error(exc)})") from None
+
+
+def parse_analysis(text: str) -> ConstraintAnalysis:
+    return _parse_model(text, ("basic_skills", "key_sub_goals"), ConstraintAnalysis, "analysis JSON")
 
 
 def parse_plan(text: str) -> FunctionPlan:
-    data = extract_json(text, ("basic_skills", "key_sub_goals"))
-    try:
-        return FunctionPlan.model_validate(data)
-    except ValidationError as exc:
-        raise ReplyFormatError(f"the JSON block does not match the requested form ({_model_error(exc)})") from None
+    return _parse_model(text, ("basic_skills", "key_sub_goals"), FunctionPlan, "JSON block")
 
 
 def parse_review(text: str) -> ReviewVerdict:
-    data = extract_json(text, ("policy_ok", "reward_ok"))
-    try:
-        return ReviewVerdict.model_validate(data)
-    except ValidationError as exc:
-        raise ReplyFormatError(f"the review JSON does not match the requested form ({_model_error(exc)})") from None
+    return _parse_model(text, ("policy_ok", "reward_ok"), ReviewVerdict, "review JSON")
 
 
 def parse_official_plan(text: str) -> FunctionPlan:
