@@ -44,10 +44,18 @@ _register_all()
 def main() -> None:
     """Console entry point: run the app, turning user errors into one line and exit code 2."""
     try:
-        app()
+        code = app(standalone_mode=False)  # click returns typer.Exit's code instead of exiting
+    except typer.Exit as exc:
+        raise SystemExit(exc.exit_code) from None
+    except typer.TyperException as exc:  # bad option value, unknown option, missing argument
+        print(f"error: {exc.format_message()}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except (typer.Abort, EOFError):
+        print("interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
     except LamarlError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise SystemExit(getattr(exc, "exit_code", 2)) from None
     except ValidationError as exc:  # a config model refused a value
         first = exc.errors()[0]
         where = ".".join(str(x) for x in first["loc"])
@@ -56,3 +64,5 @@ def main() -> None:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         raise SystemExit(130) from None
+    if isinstance(code, int) and code:
+        raise SystemExit(code)

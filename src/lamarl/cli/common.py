@@ -33,8 +33,15 @@ def task_config(robots: int, r_avoid: float, r_sense: float, scaling: str, **ext
     try:
         return AssemblyConfig(n_robots=robots, r_avoid=r_avoid, r_sense=r_sense, scaling=scaling, **extra)
     except ValueError as exc:  # pydantic validation error -> one line
-        first = exc.errors()[0] if hasattr(exc, "errors") else {"loc": ("?",), "msg": str(exc)}
-        raise ConfigError(f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+        raise ConfigError(pydantic_message(exc)) from None
+
+
+def pydantic_message(exc: ValueError) -> str:
+    """One line for a pydantic validation error (or any ValueError)."""
+    if not hasattr(exc, "errors"):
+        return str(exc)
+    first = exc.errors()[0]
+    return f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}"
 
 
 def set_threads(device: str, threads: int = 1) -> None:

@@ -97,7 +97,7 @@ def snapshot_from_task(task) -> Snapshot:
         cell_pos=to_np(p.cell_pos.double()),
         cell_mask=to_np(p.cell_mask),
         l_cell=to_np(task.l_cell.double()),
-        r_avoid=float(task.config.r_avoid),
+        r_avoid=float(task.config.functions_r_avoid),
         r_sense=float(task.config.r_sense),
     )
 

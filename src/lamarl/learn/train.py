@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from lamarl.errors import ConfigError, LamarlError
 from lamarl.learn.buffer import ReplayBuffer
 from lamarl.learn.maddpg import MADDPG
-from lamarl.learn.policy import ActorController, PolicyError, atomic_torch_save, save_policy
+from lamarl.learn.policy import ActorController, PolicyError, atomic_torch_save, provenance, save_policy
 from lamarl.shapes import LETTERS
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
@@ -37,6 +37,38 @@ METHODS: tuple[str, ...] = ("lamarl", "no-prior", "mdr")
 
 class TrainingError(LamarlError):
     """Training stopped: NaN loss, failing generated function, ... (the run directory keeps everything)."""
+
+
+class TrainingInterrupted(TrainingError):
+    """Ctrl-C: a checkpoint was saved and the message says how to resume."""
+
+    exit_code = 130
+
+
+def first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception message (torch's are many lines long)."""
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+
+
+def claim_run_dir(path: Path, cfg: "TrainConfig", *, unique: bool = False) -> Path:
+    """Create ``path`` and write its ``config.json`` exclusively, so two runs can never share a directory.
+
+    A directory that already holds a run is refused (or, with ``unique``, ``path-2``, ``path-3``, ... is
+    tried), since writing into it would overwrite its policy and interleave its logs."""
+    for n in range(1, 10_000):
+        candidate = path if n == 1 else path.with_name(f"{path.name}-{n}")
+        candidate.mkdir(parents=True, exist_ok=True)
+        try:
+            with open(candidate / "config.json", "x") as fh:
+                fh.write(cfg.model_dump_json(indent=2))
+            return candidate
+        except FileExistsError:
+            if not unique:
+                raise ConfigError(
+                    f"{str(candidate)!r} already holds a training run; continue it with "
+                    f"'lamarl train --resume {candidate}' or choose another --out"
+                ) from None
+    raise ConfigError(f"no free run directory next to {str(path)!r}")
 
 
 class TrainConfig(BaseModel):
@@ -60,9 +92,15 @@ class TrainConfig(BaseModel):
     alpha: float | None = Field(None, ge=0, description="prior weight in the actor loss")
     prior_mask: bool | None = None
     epsilon: float | None = Field(None, ge=0, le=1, description="P(whole swarm acts uniformly at random) per step")
-    noise_start: float | None = Field(None, ge=0)
-    noise_end: float | None = Field(None, ge=0)
-    noise_decay_episodes: int = Field(3000, ge=1)
+    noise_start: float | None = Field(None, ge=0, description="Gaussian exploration std at episode 0")
+    noise_end: float | None = Field(None, ge=0, description="floor of the exploration std")
+    noise_decay: float | None = Field(
+        None, ge=0, description="std decrease per episode (official: 0.9/3000 = 3e-4, floor reached at ~1334)"
+    )
+    alpha_warmup: float | None = Field(
+        None, ge=0, description="prior weight during the first alpha_warmup_updates updates (official: 0.15)"
+    )
+    alpha_warmup_updates: int | None = Field(None, ge=0, description="updates that use alpha_warmup (official: 20)")
     updates_per_episode: int = Field(20, ge=0)
     buffer_rows: int = Field(600_000, ge=1)
     obs_layout: Literal["paper", "official"] | None = None
@@ -83,13 +121,13 @@ class TrainConfig(BaseModel):
         if self.functions is None:
             self.functions = "mdr" if self.method == "mdr" else "paper"
         if self.method != "lamarl":
-            self.alpha = 0.0
+            self.alpha = self.alpha_warmup = 0.0
         if self.method == "lamarl" and self.alpha == 0:
             raise ConfigError("method 'lamarl' needs alpha > 0 (use --method no-prior for alpha = 0)")
         if self.task is None:
             self.task = AssemblyConfig(obs_layout=self.obs_layout, shapes=LETTERS, max_steps=self.episode_length)
-        elif self.task.obs_layout != self.obs_layout:
-            self.task = self.task.model_copy(update={"obs_layout": self.obs_layout})
+        elif self.task.obs_layout != self.obs_layout or self.task.max_steps != self.episode_length:
+            self.task = self.task.model_copy(update={"obs_layout": self.obs_layout, "max_steps": self.episode_length})
         if self.buffer_rows < self.batch_size:
             raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")
         return self
@@ -101,17 +139,31 @@ PRESETS: dict[str, dict] = {
     # the authors' effective weight (0.03 on a per-component MSE = 0.015 on the squared norm).
     # "exploration rate 0.6" is read as epsilon (whole-swarm random steps), "noise scale 0.1" as the
     # Gaussian noise std.
-    "paper": dict(gamma=0.99, alpha=0.015, prior_mask=False, epsilon=0.6, noise_start=0.1, noise_end=0.1, obs_layout="paper"),
-    # The authors' code (official_spec §C): gamma 0.95, epsilon 0.1, noise 0.9 -> 0.5 linearly over
-    # 3000 episodes, effective prior weight 0.03 (MSE) with the near-zero prior mask, 192-number obs.
-    "official": dict(gamma=0.95, alpha=0.015, prior_mask=True, epsilon=0.1, noise_start=0.9, noise_end=0.5, obs_layout="official"),
+    "paper": dict(
+        gamma=0.99, alpha=0.015, alpha_warmup=0.015, alpha_warmup_updates=0, prior_mask=False, epsilon=0.6,
+        noise_start=0.1, noise_end=0.1, noise_decay=0.0, obs_layout="paper",
+    ),
+    # The authors' code (docs/authors_code.md, "Training"): gamma 0.95, epsilon 0.1, noise 0.9 decreasing
+    # by 0.9/3000 per episode to a floor of 0.5 (reached at episode ~1334), prior weight 0.3 x MSE for
+    # the 20 updates after the first episode and 0.03 x MSE afterwards (= 0.15 and 0.015 on the squared
+    # norm), the near-zero prior mask, 192-number observation.
+    "official": dict(
+        gamma=0.95, alpha=0.015, alpha_warmup=0.15, alpha_warmup_updates=20, prior_mask=True, epsilon=0.1,
+        noise_start=0.9, noise_end=0.5, noise_decay=0.9 / 3000, obs_layout="official",
+    ),
 }
 
 
 def noise_at(cfg: TrainConfig, episode: int) -> float:
-    """Linear decay from noise_start to noise_end over noise_decay_episodes (official: 3e-4 per episode)."""
-    frac = min(1.0, episode / cfg.noise_decay_episodes)
-    return cfg.noise_start + (cfg.noise_end - cfg.noise_start) * frac
+    """The authors' schedule: ``max(noise_end, noise_start - noise_decay * episode)``."""
+    return max(cfg.noise_end, cfg.noise_start - cfg.noise_decay * episode)
+
+
+def alpha_at(cfg: TrainConfig, update: int) -> float:
+    """Prior weight of gradient step ``update`` (0-based): the warm-up weight first, then ``alpha``."""
+    if cfg.alpha == 0:
+        return 0.0
+    return cfg.alpha_warmup if update < cfg.alpha_warmup_updates else cfg.alpha
 
 
 class Trainer:
@@ -124,7 +176,11 @@ class Trainer:
         *,
         reward_model: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
         progress: Callable[[int, int, dict], None] | None = None,
+        resuming: bool = False,
+        unique: bool = False,
     ) -> None:
+        """A new run claims ``run_dir`` (refused when it already holds a run; with ``unique`` the next free
+        ``run_dir-2``, ``-3``, ... is taken instead); ``resuming`` reopens an existing run (see :meth:`resume`)."""
         from lamarl.functions.bundle import load_bundle
 
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
@@ -133,7 +189,8 @@ class Trainer:
         self.bundle = load_bundle(cfg.functions)
         if cfg.method == "lamarl" and not self.bundle.has_prior:
             raise ConfigError(f"method 'lamarl' needs a bundle with a prior policy; {self.bundle.describe()} has none")
-        self.run_dir.mkdir(parents=True, exist_ok=True)  # only once the inputs are known to be valid
+        if not resuming:  # only once the inputs are known to be valid
+            self.run_dir = claim_run_dir(self.run_dir, cfg, unique=unique)
         self.reward_model = reward_model
         torch.manual_seed(cfg.seed)  # network initialisation only; all sampling uses explicit generators
         self.task = AssemblyTask(cfg.task, n_envs=cfg.envs, device=cfg.device)
@@ -148,6 +205,7 @@ class Trainer:
         self.generator.manual_seed(cfg.seed + 1)
         self.episode = 0
         self.iteration = 0
+        self.updates = 0
         self.wall_seconds = 0.0
         self.timing = {"simulation": 0.0, "functions": 0.0, "policy": 0.0, "updates": 0.0, "evaluation": 0.0}
         self.last_eval: dict = {}
@@ -163,6 +221,7 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "episode": self.episode,
             "iteration": self.iteration,
+            "updates": self.updates,
             "wall_seconds": self.wall_seconds,
             "timing": self.timing,
             "last_eval": self.last_eval,
@@ -178,18 +237,35 @@ class Trainer:
             self.checkpoint_path.replace(self.run_dir / "checkpoint.prev.pt")
         fresh.replace(self.checkpoint_path)
 
+    @classmethod
+    def resume(cls, run_dir: Path, *, episodes: int | None = None, **kwargs) -> "Trainer":
+        """Reopen a run from its ``config.json`` and newest readable checkpoint (from scratch if it has none)."""
+        cfg = config_from_run(run_dir)
+        if episodes is not None:
+            cfg = cfg.model_copy(update={"episodes": episodes})
+        trainer = cls(cfg, run_dir, resuming=True, **kwargs)
+        trainer.load_checkpoint()
+        return trainer
+
     def load_checkpoint(self) -> None:
+        """Restore the newest readable checkpoint; a run killed before its first one restarts from episode 0.
+
+        ``progress.csv`` and ``eval.csv`` are cut back to the restored episode, so no row appears twice."""
         errors = []
-        for path in (self.checkpoint_path, self.run_dir / "checkpoint.prev.pt"):
-            if not path.exists():
-                continue
+        candidates = [p for p in (self.checkpoint_path, self.run_dir / "checkpoint.prev.pt") if p.exists()]
+        if not candidates:
+            self.log_event("no checkpoint yet: the run restarts from episode 0")
+            self._truncate_logs()
+            return
+        for path in candidates:
             try:
                 state = torch.load(path, map_location=self.cfg.device, weights_only=True)
                 self.learner.load_state_dict(state["learner"])
             except Exception as exc:
-                errors.append(f"{path.name}: {type(exc).__name__}: {exc}")
+                errors.append(f"{path.name}: {type(exc).__name__}: {first_line(exc)}")
                 continue
             self.episode, self.iteration = int(state["episode"]), int(state["iteration"])
+            self.updates = int(state.get("updates", self.iteration * self.cfg.updates_per_episode * self.cfg.envs))
             self.wall_seconds = float(state["wall_seconds"])
             self.timing.update(state["timing"])
             self.last_eval = state["last_eval"]
@@ -199,10 +275,25 @@ class Trainer:
             self._seeded = True
             if errors:
                 self.log_event(f"resumed from {path.name}; newer checkpoint unreadable: {errors[0]}")
+            self._truncate_logs()
             return
-        if errors:
-            raise PolicyError(f"no readable checkpoint in {str(self.run_dir)!r}: " + "; ".join(errors))
-        raise PolicyError(f"run directory {str(self.run_dir)!r} has no checkpoint to resume from")
+        raise PolicyError(f"no readable checkpoint in {str(self.run_dir)!r}: " + "; ".join(errors))
+
+    def _truncate_logs(self) -> None:
+        """Drop the log rows written after the restored episode (they are produced again)."""
+        for name in ("progress.csv", "eval.csv"):
+            path = self.run_dir / name
+            if not path.is_file():
+                continue
+            with open(path, newline="") as fh:
+                rows = list(csv.reader(fh))
+            if not rows:
+                continue
+            kept = [rows[0]] + [r for r in rows[1:] if r and float(r[0]) <= self.episode]
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "w", newline="") as fh:
+                csv.writer(fh).writerows(kept)
+            tmp.replace(path)
 
     def log_event(self, message: str) -> None:
         with open(self.run_dir / "events.log", "a") as fh:
@@ -280,7 +371,9 @@ class Trainer:
         sums = {"critic_loss": 0.0, "actor_loss": 0.0, "q_mean": 0.0, "prior_loss": 0.0}
         n = cfg.updates_per_episode * cfg.envs
         for _ in range(n):
+            self.learner.alpha = alpha_at(cfg, self.updates)
             stats = self.learner.update(self.buffer.sample(cfg.batch_size, self.generator))
+            self.updates += 1
             for k in sums:
                 sums[k] += getattr(stats, k)
         out = {k: v / n for k, v in sums.items()}
@@ -365,13 +458,20 @@ class Trainer:
                     self.save_checkpoint()
                 if self.progress:
                     self.progress(self.episode, cfg.episodes, {**row, **self.last_eval})
+        except KeyboardInterrupt:
+            self.save_checkpoint()
+            self.log_event(f"interrupted at episode {self.episode}; checkpoint saved")
+            raise TrainingInterrupted(
+                f"interrupted at episode {self.episode}/{cfg.episodes}; checkpoint saved. "
+                f"Continue with: lamarl train --resume {self.run_dir}"
+            ) from None
         finally:
             if writer:
                 writer.close()
         save_policy(self.run_dir / "policy.pt", self.learner.actor, {
             "hidden": cfg.hidden, "layers": cfg.layers, "obs_layout": cfg.obs_layout, "method": cfg.method,
             "functions": cfg.functions, "preset": cfg.preset, "episodes": self.episode, "seed": cfg.seed,
-            "task": json.loads(cfg.task.model_dump_json()),
+            "task": json.loads(cfg.task.model_dump_json()), **provenance(),
         })
         summary = self.summary()
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -63,6 +63,10 @@ class AssemblyConfig(BaseModel):
     n_robots: int = Field(30, ge=1, description="swarm size n_robot")
     r_avoid: float = Field(0.1, gt=0, description="collision radius r_avoid (m), paper convention")
     r_sense: float = Field(0.4, gt=0, description="sensing radius r_sense (m)")
+    function_r_avoid: float | None = Field(
+        None, gt=0, description="r_avoid the generated functions are given (m); None: r_avoid. A value above "
+        "r_avoid is a safety margin: their repulsion and collision test act before a collision is counted",
+    )
     n_hn: int = Field(6, ge=0, description="neighbours in the observation n_hn")
     n_hc: int = Field(80, ge=0, description="cells in the observation n_hc")
     obs_layout: ObsLayout = "paper"
@@ -84,6 +88,11 @@ class AssemblyConfig(BaseModel):
     @classmethod
     def _tuple(cls, v):
         return (v,) if isinstance(v, str) else tuple(v)
+
+    @property
+    def functions_r_avoid(self) -> float:
+        """The ``r_avoid`` constant of the basic APIs (generated prior and reward)."""
+        return self.r_avoid if self.function_r_avoid is None else self.function_r_avoid
 
     @property
     def obs_dim(self) -> int:
