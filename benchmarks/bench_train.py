@@ -3,7 +3,8 @@
 Run on demand (not a test):  python benchmarks/bench_train.py [--quick] [--threads 1]
 Baseline measured in the same run: one environment at a time (the authors' loop structure); the
 vectorised configurations print their speed-up over it. The authors' own code takes 0.75-0.82 s per
-episode on the 2-core reference machine (shared/research/official_perf.md).
+episode on the 2-core reference machine (measured once with their training loop, 1 torch thread; their
+code is not part of this repository, so that number is not re-measured here).
 """
 
 from __future__ import annotations

@@ -88,3 +88,102 @@ def test_demo_writes_its_run_directory(tmp_path):
     for name in ("metrics.md", "metrics.json", "meanshift_trajectories.png", "meanshift.gif"):
         assert (out / name).is_file()
     assert "lamarl demo" in (out / "metrics.md").read_text()
+
+
+def one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1, result.stderr
+    for needle in needles:
+        assert needle in result.stderr, result.stderr
+
+
+def test_zero_steps_or_envs_is_one_line():
+    one_line_error(lamarl("simulate", "--steps", "0"), "--steps")
+    one_line_error(lamarl("simulate", "--envs", "0"), "--envs")
+    one_line_error(lamarl("eval", "--controller", "meanshift", "--steps", "0"), "--steps")
+
+
+def test_unknown_shape_name_lists_the_names():
+    result = lamarl("simulate", "--shape", "Rr", "--steps", "1")
+    one_line_error(result, "'Rr'", "neither a built-in shape", "plus", "nor an image file")
+
+
+def test_version():
+    result = lamarl("--version")
+    assert result.returncode == 0 and result.stdout.startswith("lamarl ")
+
+
+def test_height_scaling_simulates():
+    # the README's --scaling height: every letter tall enough for 30 robots runs (l_cell was a numpy float64)
+    result = runner.invoke(app, ["simulate", "--scaling", "height", "--shape", "T", "--steps", "3", "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["results"][0]["shape"] == "T"
+
+
+def test_pictures_go_into_folders_that_do_not_exist_yet(tmp_path):
+    deep = tmp_path / "a" / "b"
+    result = runner.invoke(app, ["simulate", "--shape", "O", "--steps", "5", "--png", str(deep / "s.png"),
+                                 "--gif", str(deep / "g" / "s.gif")])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["eval", "--controller", "rule", "--shapes", "O", "--steps", "5",
+                                 "--png", str(deep / "e" / "e.png")])
+    assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["shapes", "render", "plus", "-o", str(deep / "r" / "plus.png")])
+    assert result.exit_code == 0, result.output
+    for path in ("s.png", "g/s.gif", "e/e.png", "r/plus.png"):
+        assert (deep / path).stat().st_size > 500
+
+
+def test_gif_honours_the_frame_rate(tmp_path):
+    for fps in (10, 4):
+        gif = tmp_path / f"run{fps}.gif"
+        result = runner.invoke(app, ["simulate", "--shape", "O", "--steps", "10", "--gif", str(gif), "--fps", str(fps)])
+        assert result.exit_code == 0, result.output
+        with Image.open(gif) as img:
+            assert img.info["duration"] == pytest.approx(1000 / fps, abs=1)  # milliseconds per frame
+
+
+def test_eval_pictures_show_the_rollouts_of_the_table(tmp_path):
+    # per-shape: the animation is the first shape's own rollout (11 states, a frame every 5 steps -> 3 frames),
+    # not a re-simulation of all shapes in sequence
+    gif = tmp_path / "first.gif"
+    result = runner.invoke(app, ["eval", "--controller", "meanshift", "--shapes", "R,L", "--steps", "10",
+                                 "--gif", str(gif), "--json"])
+    assert result.exit_code == 0, result.output
+    with Image.open(gif) as img:
+        assert img.n_frames == 3
+    seq = tmp_path / "seq.gif"
+    result = runner.invoke(app, ["eval", "--controller", "meanshift", "--shapes", "R,L", "--steps", "10",
+                                 "--protocol", "sequential", "--gif", str(seq), "--json"])
+    assert result.exit_code == 0, result.output
+    with Image.open(seq) as img:
+        assert img.n_frames == 5  # the whole sequence: 21 states
+
+
+def test_eval_protocols_and_collision_keys():
+    keys = {"collisions_per_step", "collisions_per_step_last_100", "m2_official_mean", "m2n_mean", "m1_mean"}
+    docs = {}
+    for protocol in ("per-shape", "sequential"):
+        result = runner.invoke(app, ["eval", "--controller", "rule", "--shapes", "R,O", "--steps", "6",
+                                     "--protocol", protocol, "--json"])
+        assert result.exit_code == 0, result.output
+        docs[protocol] = json.loads(result.stdout)
+        assert docs[protocol]["protocol"] == protocol
+        assert keys <= set(docs[protocol]["results"][0])
+    # the sequential swarm starts O where R left it: a different run from O's own seeded start
+    assert docs["per-shape"]["results"][1]["m1_mean"] != docs["sequential"]["results"][1]["m1_mean"]
+    result = runner.invoke(app, ["eval", "--controller", "rule", "--shapes", "O", "--steps", "3", "--robots", "12", "--json"])
+    assert result.exit_code == 0 and json.loads(result.stdout)["robots"] == 12
+    assert lamarl("eval", "--controller", "rule", "--protocol", "zigzag").returncode == 2
+
+
+def test_avg_row_averages_every_column():
+    from lamarl.evaluate import average_row, ShapeResult
+
+    fields = dict(m1_std=0, m2_mean=0, m2_std=0, m2_official_mean=0, m2_official_std=0, collision_steps=0,
+                  collisions_per_step_last_100=0, collisions_entry=0, collisions_edge=0, collisions_interior=0,
+                  mean_reward=0, steps=300, n_envs=1)
+    rows = [ShapeResult(shape="a", m1_mean=0.2, collisions=10, collisions_per_step=1.0, **fields),
+            ShapeResult(shape="b", m1_mean=0.4, collisions=30, collisions_per_step=3.0, **fields)]
+    avg = average_row(rows)
+    assert (avg.m1_mean, avg.collisions, avg.collisions_per_step) == pytest.approx((0.3, 20.0, 2.0))

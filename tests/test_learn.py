@@ -20,7 +20,7 @@ from lamarl.errors import ConfigError
 from lamarl.learn.buffer import Batch, ReplayBuffer
 from lamarl.learn.maddpg import MADDPG
 from lamarl.learn.policy import PolicyError, load_policy_file
-from lamarl.learn.train import Trainer, TrainConfig, TrainingError
+from lamarl.learn.train import PRESETS, Trainer, TrainConfig, TrainingError, alpha_at, noise_at
 
 runner = CliRunner()
 TINY = dict(episodes=4, envs=2, episode_length=10, batch_size=32, updates_per_episode=2, eval_every=4,
@@ -110,16 +110,17 @@ def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):
     run = tmp_path / "run"
     Trainer(tiny(), run).run()
     (run / "checkpoint.pt").write_bytes(b"garbage")
-    resumed = Trainer(tiny(), run)
-    resumed.load_checkpoint()  # falls back to checkpoint.prev.pt
+    resumed = Trainer.resume(run)  # falls back to checkpoint.prev.pt
     assert resumed.episode == 2
     assert "unreadable" in (run / "events.log").read_text()
     (run / "checkpoint.prev.pt").write_bytes(b"garbage too")
-    with pytest.raises(PolicyError, match="no readable checkpoint"):
-        Trainer(tiny(), run).load_checkpoint()
+    with pytest.raises(PolicyError, match="no readable checkpoint") as exc:
+        Trainer.resume(run)
+    assert "\n" not in str(exc.value) and "weights_only" not in str(exc.value)  # one line, no unsafe advice
     (run / "policy.pt").write_bytes(b"\x00" * 10)
-    with pytest.raises(PolicyError, match="corrupt"):
+    with pytest.raises(PolicyError, match="corrupt") as exc:
         load_policy_file(run / "policy.pt")
+    assert "\n" not in str(exc.value) and "weights_only" not in str(exc.value)
 
 
 def test_kill_and_resume_finishes_all_episodes(tmp_path):
@@ -191,3 +192,139 @@ def test_shipped_policies_load_and_evaluate(name):
     result = runner.invoke(app, ["eval", name, "--shapes", "O", "--steps", "5", "--json"])
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["results"][0]["shape"] == "O"
+
+
+def lamarl_cli(*args, timeout=300, **kwargs):
+    return subprocess.run([sys.executable, "-m", "lamarl", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+TINY_CLI = ["--envs", "1", "--episode-length", "10", "--batch-size", "32", "--updates-per-episode", "1",
+            "--eval-every", "100", "--set", "eval_steps=5", "--set", 'eval_shapes=["O"]']
+
+
+def test_official_noise_schedule_and_prior_warmup_are_the_authors():
+    cfg = tiny(preset="official")
+    # 0.9 - 3e-4 per episode, floor 0.5 from episode ~1334 on
+    assert noise_at(cfg, 0) == pytest.approx(0.9)
+    assert noise_at(cfg, 1000) == pytest.approx(0.6)
+    assert noise_at(cfg, 1333) == pytest.approx(0.5, abs=1e-3) and noise_at(cfg, 1334) == 0.5
+    assert noise_at(cfg, 3000) == 0.5
+    # 0.3 x MSE for the 20 updates after the first episode, then 0.03 x MSE (halved on the squared norm)
+    assert [alpha_at(cfg, u) for u in (0, 19, 20, 5000)] == pytest.approx([0.15, 0.15, 0.015, 0.015])
+    paper = tiny(preset="paper")
+    assert noise_at(paper, 0) == noise_at(paper, 2999) == 0.1
+    assert alpha_at(paper, 0) == paper.alpha
+    assert alpha_at(tiny(method="no-prior"), 0) == 0.0
+
+
+def test_trainer_applies_the_warmup_weight(tmp_path):
+    trainer = Trainer(tiny(episodes=1, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run")
+    trainer.run()
+    assert trainer.updates == 5 and trainer.learner.alpha == 0.15  # 5 updates, all inside the warm-up
+    trainer = Trainer(tiny(episodes=2, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run2")
+    trainer.run()
+    assert trainer.updates == 10 and trainer.learner.alpha == 0.015  # updates 7.. use the regular weight
+
+
+def test_episodes_zero_or_negative_is_a_one_line_error(tmp_path):
+    for value in ("0", "-3"):
+        result = lamarl_cli("train", "--episodes", value, "--out", tmp_path / "x", timeout=60)
+        assert result.returncode == 2, result.stderr
+        assert result.stderr.count("\n") == 1 and result.stderr.startswith("error: ") and "--episodes" in result.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def test_an_existing_run_directory_is_refused_and_default_names_are_unique(tmp_path):
+    Trainer(tiny(), tmp_path / "run").run()
+    before = (tmp_path / "run" / "progress.csv").read_text()
+    with pytest.raises(ConfigError, match="--resume"):
+        Trainer(tiny(), tmp_path / "run")
+    assert (tmp_path / "run" / "progress.csv").read_text() == before  # nothing appended, nothing overwritten
+    first = Trainer(tiny(), tmp_path / "same", unique=True)
+    second = Trainer(tiny(), tmp_path / "same", unique=True)  # started "in the same second"
+    assert first.run_dir != second.run_dir and second.run_dir.name == "same-2"
+    result = lamarl_cli("train", "--episodes", "2", *TINY_CLI, "--out", tmp_path / "run", timeout=60)
+    assert result.returncode == 2 and "already holds a training run" in result.stderr
+    assert f"--resume {tmp_path / 'run'}" in result.stderr
+
+
+def test_default_run_directory_names_the_bundle(tmp_path):
+    result = lamarl_cli("train", "--episodes", "1", *TINY_CLI, "--functions", "authors", "--json", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    run_dir = Path(json.loads(result.stdout)["run_dir"])
+    assert run_dir.name.startswith("assembly__lamarl__authors__0__")
+
+
+def test_resume_without_checkpoint_restarts_and_resume_truncates_the_logs(tmp_path):
+    run = tmp_path / "run"
+    trainer = Trainer(tiny(episodes=4, checkpoint_every=100), run)  # killed before its first checkpoint
+    assert not (run / "checkpoint.pt").exists()
+    resumed = Trainer.resume(run)
+    assert resumed.episode == 0
+    resumed.run()
+    assert [int(r["episode"]) for r in read_csv(run / "progress.csv")] == [2, 4]
+    # a checkpoint at episode 2, then rows up to 6: resuming drops the rows after episode 2
+    run2 = tmp_path / "run2"
+    Trainer(tiny(episodes=6, checkpoint_every=2), run2).run()
+    (run2 / "checkpoint.prev.pt").unlink()
+    trainer = Trainer.resume(run2)
+    assert trainer.episode == 6
+    state = torch.load(run2 / "checkpoint.pt", weights_only=True)
+    state["episode"] = 2
+    torch.save(state, run2 / "checkpoint.pt")
+    Trainer.resume(run2, episodes=6).run()
+    episodes = [int(r["episode"]) for r in read_csv(run2 / "progress.csv")]
+    assert episodes == [2, 4, 6]
+    assert [int(r["episode"]) for r in read_csv(run2 / "eval.csv")] == [4, 6]
+
+
+def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
+    run = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "lamarl", "train", "--episodes", "100000", *TINY_CLI,
+                             "--checkpoint-every", "100000", "--out", str(run)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "progress.csv").exists():
+        time.sleep(0.2)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "checkpoint saved" in err and f"lamarl train --resume {run}" in err and "Traceback" not in err
+    assert Trainer.resume(run).episode > 0
+
+
+def test_a_log_file_gets_plain_progress_lines(tmp_path):
+    result = lamarl_cli("train", "--episodes", "6", *TINY_CLI, "--log-every", "2", "--out", tmp_path / "run")
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = [line for line in result.stderr.splitlines() if line.startswith("train: episode")]
+    assert [line.split()[2] for line in lines] == ["2/6", "4/6", "6/6"]
+
+
+def test_train_options_for_layout_shapes_and_robots(tmp_path):
+    result = lamarl_cli("train", "--episodes", "1", *TINY_CLI, "--obs-layout", "paper", "--shapes", "L,plus",
+                        "--robots", "12", "--set", "task.function_r_avoid=0.13", "--out", tmp_path / "run", timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["obs_layout"] == "paper" and cfg["task"]["obs_layout"] == "paper"
+    assert cfg["task"]["shapes"] == ["L", "plus"] and cfg["task"]["n_robots"] == 12
+    assert cfg["task"]["function_r_avoid"] == 0.13
+    _, header = load_policy_file(tmp_path / "run" / "policy.pt")
+    assert header["obs_dim"] == 190 and header["functions"] == "paper" and header["preset"] == "official"
+    assert header["command"].startswith("lamarl train --episodes 1") and "git_commit" in header
+    bad = lamarl_cli("train", "--obs-layout", "nope", "--out", tmp_path / "bad", timeout=60)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: --obs-layout")
+
+
+def test_policy_file_sets_up_its_own_task():
+    import lamarl
+
+    policy = lamarl.load_policy("shipped")
+    assert policy.task_config.obs_layout == policy.header["obs_layout"]
+    task = policy.make_task(n_envs=2, shapes=("R",))
+    task.reset(seed=0)
+    action = policy(task)
+    assert action.shape == (2, 30, 2) and task.observation().shape[-1] == policy.actor.obs_dim
+    with pytest.raises(PolicyError, match="obs_layout"):
+        policy.make_task(obs_layout="paper" if policy.task_config.obs_layout == "official" else "official")

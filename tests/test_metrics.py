@@ -10,7 +10,7 @@ from lamarl.metrics import (
     coverage_rate,
     voronoi_counts,
     voronoi_uniformity,
-    voronoi_uniformity_normalized,
+    voronoi_uniformity_official,
 )
 
 SQUARE = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]  # 4 cells on a unit square
@@ -57,16 +57,16 @@ def test_voronoi_equal_split_is_perfectly_uniform():
     pos = t([[[0.1, 0.5], [1.2, 0.5]]])  # robot 0 owns the x=0 cells, robot 1 the x=1 cells
     torch.testing.assert_close(voronoi_counts(pos, cells, valid), t([[2.0, 2.0]]))
     torch.testing.assert_close(voronoi_uniformity(pos, cells, valid), t([0.0]))
-    torch.testing.assert_close(voronoi_uniformity_normalized(pos, cells, valid), t([0.0]))
+    torch.testing.assert_close(voronoi_uniformity_official(pos, cells, valid), t([0.0]))  # span 0 -> 0
 
 
 def test_voronoi_one_robot_owns_everything():
     cells, valid = cells_of(SQUARE)
     pos = t([[[0.1, 0.5], [3.0, 0.5]]])
     torch.testing.assert_close(voronoi_counts(pos, cells, valid), t([[4.0, 0.0]]))
-    # counts [4, 0]: mean 2, population variance 4 ; normalised [1, 0]: variance 0.25
+    # counts [4, 0]: mean 2, population variance 4 ; authors: (4 - 0) / (4 - 0) = 1
     torch.testing.assert_close(voronoi_uniformity(pos, cells, valid), t([4.0]))
-    torch.testing.assert_close(voronoi_uniformity_normalized(pos, cells, valid), t([0.25]))
+    torch.testing.assert_close(voronoi_uniformity_official(pos, cells, valid), t([1.0]))
 
 
 def test_voronoi_three_robots_hand_computed():
@@ -74,9 +74,17 @@ def test_voronoi_three_robots_hand_computed():
     pos = t([[[0.0, 0.1], [1.0, 1.1], [5.0, 5.0]]])
     # robot 0 owns (0,0),(1,0),(0,1) ; robot 1 owns (1,1) ; robot 2 nothing -> [3, 1, 0]
     torch.testing.assert_close(voronoi_counts(pos, cells, valid), t([[3.0, 1.0, 0.0]]))
-    # var = ((5/3)^2 + (1/3)^2 + (4/3)^2) / 3 = 14/9 ; normalised [1, 1/3, 0]: var = 14/81
+    # var = ((5/3)^2 + (1/3)^2 + (4/3)^2) / 3 = 14/9 ; authors: (14/9 - 0) / (3 - 0) = 14/27
     torch.testing.assert_close(voronoi_uniformity(pos, cells, valid), t([14 / 9]))
-    torch.testing.assert_close(voronoi_uniformity_normalized(pos, cells, valid), t([14 / 81]))
+    torch.testing.assert_close(voronoi_uniformity_official(pos, cells, valid), t([14 / 27]))
+
+
+def test_voronoi_official_goes_negative_for_good_configurations():
+    # counts [3, 2, 2]: var = 2/9, min 2, max 3 -> (2/9 - 2) / 1 = -16/9 (the authors' formula, kept as is)
+    cells, valid = cells_of([[0, 0], [0, 0.2], [0, 0.4], [5, 0], [5, 0.2], [10, 0], [10, 0.2]])
+    pos = t([[[0, 0.2], [5, 0.1], [10, 0.1]]])
+    torch.testing.assert_close(voronoi_counts(pos, cells, valid), t([[3.0, 2.0, 2.0]]))
+    torch.testing.assert_close(voronoi_uniformity_official(pos, cells, valid), t([2 / 9 - 2.0]))
 
 
 def test_voronoi_counts_skip_padded_cells():
@@ -88,13 +96,13 @@ def test_voronoi_counts_skip_padded_cells():
     assert float(counts.sum()) == 4.0
 
 
-def test_voronoi_normalized_is_zero_for_equal_counts_of_any_size():
+def test_voronoi_variants_are_zero_for_equal_counts_of_any_size():
     # 3 robots, 6 cells, 2 each: both variants 0
     cells, valid = cells_of([[0, 0], [0, 0.2], [5, 0], [5, 0.2], [10, 0], [10, 0.2]])
     pos = t([[[0, 0.1], [5, 0.1], [10, 0.1]]])
     torch.testing.assert_close(voronoi_counts(pos, cells, valid), t([[2.0, 2.0, 2.0]]))
     assert float(voronoi_uniformity(pos, cells, valid)) == 0.0
-    assert float(voronoi_uniformity_normalized(pos, cells, valid)) == 0.0
+    assert float(voronoi_uniformity_official(pos, cells, valid)) == 0.0
 
 
 def test_collision_pairs():

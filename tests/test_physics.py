@@ -1,6 +1,6 @@
 """Disk-robot physics (lamarl.sim.physics): contacts, walls, velocity clip, semi-implicit Euler.
 
-Authors' constants (official_spec §D.3): m 1, dt 0.1, body radius 0.035, k_contact 30, walls at +-2.4,
+Authors' constants (docs/authors_code.md#physics): m 1, dt 0.1, body radius 0.035, k_contact 30, walls at +-2.4,
 k_wall 100, c_wall 5, per-component velocity clip 0.8.
 """
 

@@ -103,6 +103,17 @@ def test_fatal_errors_stop_the_run_and_keep_finished_trials(tmp_path, judge, che
     assert "| Full prompt | 1 |" in (out / "table.md").read_text()
 
 
+def test_a_run_stopped_before_any_trial_reports_no_result_not_zero_percent(tmp_path, judge, checker):
+    out = tmp_path / "run"
+    config = AblationConfig(model="test-model", trials=2, concurrency=1, max_repairs=0, conditions=("full",))
+    with ScriptedServer(responder=responder) as srv:
+        with pytest.raises(BudgetExceeded):
+            run_prompt_ablation(recorder(out, srv.url, max_requests=1), out, config, judge=judge, checker=checker)
+    table = (out / "table.md").read_text()
+    assert "0.0 %" not in table.split("| paper |")[1] and "no trial completed" in table
+    assert json.loads((out / "table.json").read_text())["rows"][0]["success_rate"] is None
+
+
 def test_wilson_and_config():
     assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
     assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)

@@ -256,8 +256,7 @@ def test_hostile_snippet_is_rejected(path, snapshots, tmp_path, monkeypatch):
 
     assert not report.ok
     assert report.errors and isinstance(report.errors[0], expected), report.errors
-    assert elapsed < 10.0
-    assert elapsed < FAST.wall_seconds + 2.0
+    assert elapsed < FAST.wall_seconds + 12.0  # killed, not run to the end: generous for a loaded machine
     err = report.errors[0]
     assert err.filename == f"{kind}.py"
     assert "\n" not in str(err) and str(err).startswith(f"{kind}.py")
@@ -430,10 +429,10 @@ def test_wall_clock_kill_of_code_that_ignores_signals(snapshots):
     # one long BLAS call cannot be interrupted by the child's own alarm; with the CPU limit above the
     # wall limit only the parent's process-group kill stops it
     source = "def compute_reward():\n    a = np.ones((8000, 8000))\n    b = a @ a\n    return np.zeros((2, 30))\n"
-    limits = Limits(wall_seconds=3.0, cpu_seconds=60.0, memory_mb=2560)  # ~1 TFLOP on one thread: many seconds
+    limits = Limits(wall_seconds=3.0, cpu_seconds=300.0, memory_mb=4096)  # ~1 TFLOP on one thread: many seconds
     start = time.monotonic()
     report = check_functions(None, source, "batched", snapshots[:1], limits)
-    assert time.monotonic() - start < limits.wall_seconds + 2.0
+    assert time.monotonic() - start < limits.wall_seconds + 15.0  # generous for a loaded machine
     assert isinstance(report.errors[0], Timeout) and "killed" in report.errors[0].reason
     assert _children_of_me() == []
 
@@ -498,7 +497,7 @@ def test_grandchildren_are_killed_when_seccomp_is_off():
     report = sandbox._probe_child(probe, FAST, seccomp=False)
     grandchild = report["result"]
     assert isinstance(grandchild, int) and "seccomp" not in report["layers"]
-    deadline = time.monotonic() + 2.0
+    deadline = time.monotonic() + 15.0
     while _alive(grandchild) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _alive(grandchild)

@@ -19,3 +19,22 @@ class InfeasibleShape(LamarlError):
 
 class ConfigError(LamarlError):
     """An option is out of range or conflicts with another."""
+
+
+def first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception message (torch's run to many lines)."""
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
+
+
+def torch_load_problem(exc: BaseException) -> str:
+    """A short reason for a failed ``torch.load(..., weights_only=True)``.
+
+    torch's own message suggests ``weights_only=False``, which would let the file run code: never that."""
+    import pickle
+
+    text = str(exc)
+    if isinstance(exc, pickle.UnpicklingError) or "Weights only load failed" in text:
+        return "not a torch file of plain tensors (damaged, or not written by lamarl)"
+    if "PytorchStreamReader" in text or "zip archive" in text or isinstance(exc, EOFError):
+        return "truncated or damaged archive"
+    return f"{type(exc).__name__}: {first_line(exc)}"

@@ -3,10 +3,10 @@
 * ``coverage_rate`` (M1) = n_occupied / n_cell, a cell occupied when a robot is within ``r_avoid``.
 * ``voronoi_uniformity`` (M2) = sum_i (n_v,i - mean n_v)^2 / n_robot, with n_v,i the number of cells
   whose nearest robot is i (the cells of robot i's Voronoi region). Lower is more uniform.
-* ``voronoi_uniformity_normalized``: the authors' evaluation wrapper min-max normalises before the
-  variance (official_spec §D.6, "(var - min)/(max - min)"). We read that as the variance of the
-  counts rescaled to [0, 1] by their min and max over the swarm (0 when all counts are equal); this is
-  the scale of the paper's Table I (M2 ~ 0.1).
+* ``voronoi_uniformity_official``: the formula of the authors' evaluation wrapper,
+  ``(var(c) - min(c)) / (max(c) - min(c))`` over the counts ``c`` (docs/authors_code.md, "Evaluation").
+  It is not a normalised variance: it subtracts a count from a variance, so it goes negative for good
+  configurations. Offered to compare with the authors' numbers; ``M2`` stays the headline.
 """
 
 from __future__ import annotations
@@ -47,13 +47,13 @@ def voronoi_uniformity(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch
     return counts.var(-1, unbiased=False)
 
 
-def voronoi_uniformity_normalized(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
-    """Authors' variant per env ``[E]``: variance of the counts min-max scaled to [0, 1]."""
+def voronoi_uniformity_official(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
+    """The authors' formula per env ``[E]``: ``(var(c) - min(c)) / (max(c) - min(c))``; 0 when all counts are equal."""
     counts = voronoi_counts(pos, cells, cell_valid)
-    lo = counts.min(-1, keepdim=True).values
-    span = counts.max(-1, keepdim=True).values - lo
-    scaled = torch.where(span > 0, (counts - lo) / span.clamp_min(1e-12), torch.zeros_like(counts))
-    return scaled.var(-1, unbiased=False)
+    lo, hi = counts.min(-1).values, counts.max(-1).values
+    var = counts.var(-1, unbiased=False)
+    span = hi - lo
+    return torch.where(span > 0, (var - lo) / span.clamp_min(1e-12), torch.zeros_like(var))
 
 
 def collision_pairs(pos: torch.Tensor, r_avoid: float) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """Target shapes: the 26 letters and "+", images, arrays -> grid cells in metres.
 
-A shape is discretised as in the authors' procedure (official_spec §F): binarise (Otsu), crop to the
+A shape is discretised as in the authors' procedure (docs/authors_code.md#shapes-and-r_avoid): binarise (Otsu), crop to the
 dark bounding box, lay a square grid over it, keep the cells that are *fully* inside, take cell centres,
 centre them on their mean and scale to metres.
 
@@ -80,7 +80,7 @@ class Region:
     def meanshift_r_avoid(self, n_robots: int) -> float:
         """``r_avoid`` (paper convention, a radius) that makes the shape area equal the robots' disk area.
 
-        Mean-shift's equality ``n_cell l_cell^2 = n_robot * pi * r_avoid^2`` (meanshift_spec §2.2, whose
+        Mean-shift's equality ``n_cell l_cell^2 = n_robot * pi * r_avoid^2`` (docs/meanshift.md#equality-condition, whose
         ``r_avoid`` is the collision *distance*, i.e. twice the paper's radius).
         """
         return math.sqrt(self.area / (n_robots * math.pi))
@@ -169,6 +169,7 @@ def region_from_mask(
     else:
         span = pts[:, 1].max() - pts[:, 1].min()
         l_cell = height / span if span > 0 else cell_size
+    l_cell = float(l_cell)  # a plain float whatever numpy produced, so every consumer sees one type
     return Region(name=name, cells=pts * l_cell, l_cell=l_cell, grid=grid)
 
 
@@ -270,7 +271,14 @@ def get_shape(
     cell_size: float = DEFAULT_CELL_SIZE,
 ) -> Region:
     """A built-in shape (``"A"``..``"Z"``, ``"plus"``) or an image path, discretised (cached)."""
-    key = name if (name in ("plus", "+") or (len(name) == 1 and name.isalpha())) else str(Path(name).resolve())
+    builtin = name in ("plus", "+") or (len(name) == 1 and name.isalpha())
+    if not builtin and not Path(name).exists():
+        if Path(name).suffix or "/" in name:  # meant as a file
+            raise ShapeError(f"shape image {name!r} does not exist")
+        raise ShapeError(
+            f"unknown shape {name!r}: neither a built-in shape ({', '.join(BUILTIN_SHAPES)}) nor an image file"
+        )
+    key = name if builtin else str(Path(name).resolve())
     return _cached_region(key, scaling, float(area), float(height), float(cell_size))
 
 

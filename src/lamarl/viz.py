@@ -45,6 +45,7 @@ def render_region(region, path: str | Path, r_avoid: float | None = None, n_robo
 
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
     return path
@@ -99,10 +100,12 @@ def animate(
     r_avoid: float,
     arena_half: float = 2.4,
     every: int = 5,
-    fps: int = 15,
+    fps: float = 15,
     title: str = "",
 ) -> Path:
-    """GIF (imageio) or MP4 (needs imageio-ffmpeg) of one env; ``positions`` ``[T + 1, N, 2]``."""
+    """GIF (imageio) or MP4 (needs imageio-ffmpeg) of one env; ``positions`` ``[T + 1, N, 2]``.
+
+    Every ``every``-th simulation step becomes a frame, shown for ``1 / fps`` seconds."""
     import imageio.v2 as imageio
 
     path = Path(path)
@@ -128,8 +131,9 @@ def animate(
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
-        imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
+        imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)  # imageio's pillow plugin: milliseconds
     else:
         imageio.mimsave(path, frames, fps=fps)
     return path

@@ -28,7 +28,7 @@ def _register_all() -> None:
     shapes.register(app)
     simulate.register(app)
     functions.register(app)
-    for optional in ("train", "generate", "experiment"):
+    for optional in ("train", "evaluate", "generate", "experiment"):
         try:
             module = __import__(f"lamarl.cli.{optional}", fromlist=["register"])
         except ModuleNotFoundError as exc:
@@ -39,6 +39,21 @@ def _register_all() -> None:
 
 
 _register_all()
+
+
+def _version(value: bool) -> None:
+    if value:
+        from lamarl import __version__
+
+        typer.echo(f"lamarl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="print the version and exit"),
+) -> None:
+    """LAMARL: LLM-aided multi-agent RL for swarm shape assembly (reference implementation)."""
 
 
 def main() -> None:

@@ -44,6 +44,16 @@ def pydantic_message(exc: ValueError) -> str:
     return f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}"
 
 
+def check_shapes(names: list[str], cfg: AssemblyConfig) -> None:
+    """Load every shape and check it fits the swarm before any progress bar starts (errors stay one line)."""
+    from lamarl.shapes import get_shape
+
+    for name in names:
+        region = get_shape(name, scaling=cfg.scaling, area=cfg.area, height=cfg.height, cell_size=cfg.cell_size)
+        if cfg.check_feasible:
+            region.check_feasible(cfg.n_robots, cfg.r_avoid)
+
+
 def set_threads(device: str, threads: int = 1) -> None:
     """1 torch thread on CPU by default (the machine is shared; see the benchmarks)."""
     if device == "cpu":
@@ -63,36 +73,23 @@ def emit_json(doc: dict) -> None:
 
 
 def results_table(title: str, results: list, show_reward: bool = False) -> Table:
-    """M1 / M2 as mean (std), collisions, like the paper's Table I."""
+    """M1 / M2 as mean (std) and collisions per step, like the paper's Table I."""
+    from lamarl.evaluate import COLUMNS
+
     table = Table(title=title)
-    for col in ("shape", "M1 coverage", "M2 uniformity", "M2 normalised", "collisions"):
+    for col in ("shape", *COLUMNS, *(("mean reward",) if show_reward else ())):
         table.add_column(col, justify="right")
-    if show_reward:
-        table.add_column("mean reward", justify="right")
     for r in results:
-        row = [
-            r.shape,
-            f"{r.m1_mean:.3f} ({r.m1_std:.3f})",
-            f"{r.m2_mean:.2f} ({r.m2_std:.2f})",
-            f"{r.m2n_mean:.3f} ({r.m2n_std:.3f})",
-            str(r.collisions),
-        ]
-        if show_reward:
-            row.append(f"{r.mean_reward:.3f}")
-        table.add_row(*row)
+        table.add_row(r.shape, *(cell(r) for cell in COLUMNS.values()), *((f"{r.mean_reward:.3f}",) if show_reward else ()))
     return table
 
 
 def markdown_table(results: list, show_reward: bool = False) -> str:
-    head = "| shape | M1 | M2 | M2 normalised | collisions |" + (" mean reward |" if show_reward else "")
-    sep = "|---|---|---|---|---|" + ("---|" if show_reward else "")
-    rows = [head, sep]
+    from lamarl.evaluate import COLUMNS
+
+    head = ["shape", *COLUMNS, *(("mean reward",) if show_reward else ())]
+    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results:
-        row = (
-            f"| {r.shape} | {r.m1_mean:.3f} ({r.m1_std:.3f}) | {r.m2_mean:.2f} ({r.m2_std:.2f}) | "
-            f"{r.m2n_mean:.3f} ({r.m2n_std:.3f}) | {r.collisions} |"
-        )
-        if show_reward:
-            row += f" {r.mean_reward:.3f} |"
-        rows.append(row)
+        cells = [r.shape, *(cell(r) for cell in COLUMNS.values()), *((f"{r.mean_reward:.3f}",) if show_reward else ())]
+        rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"

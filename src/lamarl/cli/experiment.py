@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 
 from lamarl.cli.common import JsonOpt, emit_json, stderr
+from lamarl.errors import ConfigError
 from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
 
 experiment_app = typer.Typer(help="The paper's experiments (compare: Table I; prompt-ablation: Table II).", no_args_is_help=True)
@@ -76,6 +77,7 @@ def compare_methods(
     methods: str = typer.Option("meanshift,shipped,prior", "--methods",
                                 help="comma list: meanshift, rule, random, prior, shipped, a run dir or a policy file"),
     shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
+    protocol: str = typer.Option("per-shape", "--protocol", help="per-shape | sequential (one swarm, the shapes in turn)"),
     steps: int = typer.Option(300, "--steps", min=1),
     seed: int = typer.Option(0, "--seed"),
     envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
@@ -83,6 +85,10 @@ def compare_methods(
     json_out: bool = JsonOpt,
 ) -> None:
     """Table I side by side: each method on each shape (fixed pose), next to the paper's numbers."""
+    from lamarl.evaluate import PROTOCOLS
+
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from lamarl.experiments.compare import compare, write_report
@@ -91,11 +97,12 @@ def compare_methods(
     names = parse_shape_list(shapes)
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     directory = out or Path("runs") / f"assembly__compare__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-    command = f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --steps {steps} --seed {seed} --envs {envs}"
+    command = (f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --protocol {protocol} "
+               f"--steps {steps} --seed {seed} --envs {envs}")
     with Progress(TextColumn("[bold]compare"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   TextColumn("{task.fields[what]}"), console=stderr) as bar:
         job = bar.add_task("compare", total=len(names) * len(method_list), what="")
-        table = compare(method_list, names, steps=steps, seed=seed, n_envs=envs,
+        table = compare(method_list, names, protocol=protocol, steps=steps, seed=seed, n_envs=envs,
                         progress=lambda m, s: bar.update(job, advance=1, what=f"{m} {s}"))
     md, js = write_report(table, directory, command)
     if json_out:
@@ -114,7 +121,6 @@ def curves(
     """Learning curves of several runs on one figure (e.g. with / without the prior: the paper's Fig. 6)."""
     import csv
 
-    from lamarl.errors import ConfigError
     from lamarl.viz import plot_curves
 
     names = [x.strip() for x in labels.split(",")] if labels else [r.name for r in runs]

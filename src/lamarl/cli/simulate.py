@@ -12,8 +12,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from lamarl.cli.common import (
     DeviceOpt, JsonOpt, RAvoidOpt, RobotsOpt, RSenseOpt, ScalingOpt, SeedOpt, emit_json, markdown_table,
-    results_table, run_dir, set_threads, stderr, task_config,
+    check_shapes, results_table, run_dir, set_threads, stderr, task_config,
 )
+from lamarl.cli.evaluate import write_media
 from lamarl.errors import ConfigError
 
 
@@ -33,6 +34,7 @@ def run_sequence(
     elif controller_name == "prior":
         raise ConfigError("--controller prior needs --functions BUNDLE (a bundled name or a directory)")
     controller = make_controller(controller_name, bundle)
+    check_shapes(shapes, config)
     with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
                   TimeRemainingColumn(), console=stderr, transient=True) as bar:
         job = bar.add_task("simulate", total=steps * len(shapes))
@@ -42,27 +44,6 @@ def run_sequence(
             progress=lambda n: bar.advance(job, n),
         )
     return results, run, task
-
-
-def write_media(run, task, results, steps: int, *, png: Optional[Path], gif: Optional[Path], mp4: Optional[Path], title: str) -> list[str]:
-    """Trajectory panels and an animation of env 0."""
-    from lamarl.viz import animate, plot_trajectories
-
-    written = []
-    pos = run.positions[:, 0].cpu().numpy()
-    vel = run.velocities[:, 0].cpu().numpy()
-    regions = task.regions
-    segments = [
-        (k * steps, (k + 1) * steps, regions[k].cells, regions[k].l_cell, regions[k].name) for k in range(len(regions))
-    ]
-    r_avoid = task.config.r_avoid
-    if png:
-        written.append(str(plot_trajectories(pos, vel, segments, png, r_avoid, title=title)))
-    for video in (gif, mp4):
-        if video:
-            frames = [regions[min(t // steps, len(regions) - 1)] for t in range(pos.shape[0])]
-            written.append(str(animate(pos, [f.cells for f in frames], [f.l_cell for f in frames], video, r_avoid, title=title)))
-    return written
 
 
 def simulate(
@@ -79,6 +60,7 @@ def simulate(
     gif: Optional[Path] = typer.Option(None, "--gif", help="write an animation of env 0 (GIF)"),
     mp4: Optional[Path] = typer.Option(None, "--mp4", help="write an animation of env 0 (MP4, needs imageio-ffmpeg)"),
     png: Optional[Path] = typer.Option(None, "--png", help="write trajectory panels of env 0 (PNG)"),
+    fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second (a frame every 5 steps)"),
     obs_layout: str = typer.Option("paper", "--obs-layout", help="paper (190) or official (192)"),
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
@@ -94,7 +76,10 @@ def simulate(
         controller, list(shape), config, steps=steps, seed=seed, envs=envs, device=device, functions=functions,
         record=bool(gif or mp4 or png),
     )
-    media = write_media(run, task, results, steps, png=png, gif=gif, mp4=mp4, title=controller) if (gif or mp4 or png) else []
+    media = (
+        write_media([(run, task.regions)], steps, config.r_avoid, png=png, gif=gif, mp4=mp4, title=controller, fps=fps)
+        if (gif or mp4 or png) else []
+    )
     total_steps = steps * len(shape)
     speed = robots * envs * total_steps / max(run.sim_seconds, 1e-9)
     if json_out:
@@ -142,8 +127,9 @@ def demo(
     for name, (make, config) in methods.items():
         stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")
         results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
-        doc["media"] += write_media(run, task, results, steps, png=directory / f"{name}_trajectories.png",
-                                    gif=directory / f"{name}.gif", mp4=None, title=name)
+        doc["media"] += write_media([(run, task.regions)], steps, config.r_avoid,
+                                    png=directory / f"{name}_trajectories.png", gif=directory / f"{name}.gif",
+                                    mp4=None, title=name)
         doc["methods"][name] = [r.to_dict() for r in results]
         report.append(f"## {name}\n\n{markdown_table(results)}")
         console.print(results_table(name, results))

@@ -1,4 +1,4 @@
-"""``lamarl train`` (MADDPG + prior, resumable) and ``lamarl eval`` (any policy or controller, Table I)."""
+"""``lamarl train``: MADDPG with the prior regulariser, resumable, with progress on a terminal or in a log."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, emit_json, pydantic_message, results_table, set_threads, stderr
+from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, emit_json, pydantic_message, set_threads, stderr
 from lamarl.errors import ConfigError
 
 
@@ -168,68 +168,5 @@ def train(
     _run(trainer, json_out, log_every)
 
 
-def evaluate(
-    policy: Optional[str] = typer.Argument(None, help="run directory, policy file, or 'shipped'"),
-    controller: Optional[str] = typer.Option(None, "--controller", help="evaluate meanshift | rule | random | prior instead"),
-    functions: Optional[str] = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
-    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
-    steps: int = typer.Option(300, "--steps", min=1),
-    seed: int = SeedOpt,
-    envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
-    png: Optional[Path] = typer.Option(None, "--png", help="trajectory panels (first shapes, env 0)"),
-    gif: Optional[Path] = typer.Option(None, "--gif", help="animation of the first shape (env 0)"),
-    device: str = DeviceOpt,
-    json_out: bool = JsonOpt,
-) -> None:
-    """The paper's table for one method: each shape at a fixed pose for --steps steps, M1/M2 mean (std)."""
-    from lamarl.controllers import make_controller
-    from lamarl.evaluate import average_row, evaluate_shapes
-    from lamarl.learn.policy import ActorController, load_policy_file, resolve_policy
-    from lamarl.shapes import parse_shape_list
-    from lamarl.tasks.assembly import AssemblyConfig
-
-    set_threads(device)
-    if (policy is None) == (controller is None):
-        raise ConfigError("give either a POLICY (run dir, file or 'shipped') or --controller, not both or neither")
-    bundle = None
-    if functions is not None:
-        from lamarl.functions.bundle import load_bundle
-
-        bundle = load_bundle(functions)
-    if policy is not None:
-        actor, header = load_policy_file(resolve_policy(policy))
-        task_cfg = AssemblyConfig.model_validate(header["task"]).model_copy(update={"max_steps": None})
-        ctrl = ActorController(actor)
-        name = f"policy {policy}"
-    else:
-        task_cfg = AssemblyConfig(max_steps=None)
-        ctrl = make_controller(controller, bundle)
-        name = controller
-    names = parse_shape_list(shapes)
-    with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=stderr) as bar:
-        job = bar.add_task("eval", total=len(names))
-        results, runs = evaluate_shapes(
-            lambda task: ctrl, names, task_cfg, steps=steps, seed=seed, n_envs=envs, device=device,
-            reward_fn=bundle.reward if bundle is not None else None, progress=lambda _: bar.advance(job),
-        )
-    rows = results + ([average_row(results)] if len(results) > 1 else [])
-    media = []
-    if png or gif:
-        from lamarl.evaluate import evaluate_sequence
-        from lamarl.cli.simulate import write_media
-
-        seq, run, task = evaluate_sequence(lambda task: ctrl, names[:6], task_cfg, steps_per_shape=steps, seed=seed,
-                                           device=device, record=True)
-        media = write_media(run, task, seq, steps, png=png, gif=gif, mp4=None, title=name)
-    if json_out:
-        emit_json({"method": name, "steps": steps, "seed": seed, "envs": envs, "results": [r.to_dict() for r in rows],
-                   "media": media})
-        return
-    Console().print(results_table(f"{name}: {steps} steps, seed {seed}", rows, show_reward=bundle is not None))
-    for m in media:
-        Console().print(f"wrote {m}")
-
-
 def register(app: typer.Typer) -> None:
     app.command("train")(train)
-    app.command("eval")(evaluate)

@@ -1,6 +1,6 @@
 """Mean-shift shape assembly (Sun et al., Nat. Commun. 2023), batched, adapted to this simulator.
 
-Follows ``meanshift_spec.md`` (the authors' Matlab code) for the three velocity commands:
+Follows ``docs/meanshift.md`` (the authors' Matlab code) for the three velocity commands:
 
 * entering ``v_ent = k_enter * g * unit(q - p)``, with ``q`` the nearest cell and ``g`` the grey level of
   the robot's position: 0 inside the shape, rising linearly through a halo of ``halo_width`` metres and

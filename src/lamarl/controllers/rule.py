@@ -1,10 +1,10 @@
-"""The authors' simplified Mean-shift-like "rule" controller (official_spec §D.5; the AIRL expert).
+"""The authors' simplified Mean-shift-like "rule" controller (docs/authors_code.md#rule-controller; the AIRL expert).
 
 a_i = clip(v_ent + v_exp + v_int, -1, 1) per component, with gains k1, k2, k3 = 1, 15, 17:
 
 * v_ent = 0 inside the shape, else ``k1 * unit(target - p_i) - v_i``;
 * v_exp = ``k2 * sum_k psi_k (c_k - p_i) / sum_k psi_k`` over the cells listed in the observation;
-* ``r_avoid`` is the authors' formula (Mean-shift's equality, official_spec §F) unless given;
+* ``r_avoid`` is the authors' formula (Mean-shift's equality, docs/authors_code.md#shapes-and-r_avoid) unless given;
 * v_int = ``-k3 (d_c / d - 1)(p_j - p_i)`` for every robot j closer than the collision distance
   ``d_c = 2 r_avoid`` (a linear spring), plus ``5 * mean_j (v_j - v_i)`` over all robots within r_sense.
 """

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 from typing import Callable
 
-from lamarl.evaluate import ShapeResult, average_row, evaluate_shapes
+from lamarl.evaluate import COLUMNS, ShapeResult, average_row, evaluate_sequence, evaluate_shapes
 
 #: The paper's Table I: M1 and M2, mean (std) over 300 steps, 30 robots. "Avg" is over all 26 letters.
 #: Its M2 is on a normalised scale (see lamarl.metrics); compare M2 trends, not values.
@@ -39,15 +39,16 @@ PAPER_TABLE_I = {
 }
 
 
-def method_controller(method: str, bundle_name: str = "paper") -> tuple[Callable, object | None]:
-    """(make_controller(task), task config or None for the default) for a method name."""
+def method_controller(method: str, bundle_name: str = "paper", bundle=None) -> tuple[Callable, object | None]:
+    """(make_controller(task), task config or None for the default) for a method name.
+
+    The task config of a trained policy is the one it was trained with (its observation layout included)."""
     from lamarl.controllers import CONTROLLERS, make_controller
     from lamarl.learn.policy import ActorController, load_policy_file, resolve_policy
     from lamarl.tasks.assembly import AssemblyConfig
 
     if method in CONTROLLERS:
-        bundle = None
-        if method == "prior":
+        if method == "prior" and bundle is None:
             from lamarl.functions.bundle import load_bundle
 
             bundle = load_bundle(bundle_name)
@@ -62,23 +63,31 @@ def compare(
     methods: list[str],
     shapes: list[str],
     *,
+    protocol: str = "per-shape",
     steps: int = 300,
     seed: int = 0,
     n_envs: int = 1,
     device: str = "cpu",
     progress: Callable[[str, str], None] | None = None,
 ) -> dict[str, list[ShapeResult]]:
-    """Evaluate every method on every shape; each list ends with the ``Avg`` row."""
+    """Evaluate every method on every shape in one protocol; each list ends with the ``Avg`` row."""
     from lamarl.tasks.assembly import AssemblyConfig
 
     table: dict[str, list[ShapeResult]] = {}
     for method in methods:
         make, config = method_controller(method)
         config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
-        results, _ = evaluate_shapes(
-            make, shapes, config, steps=steps, seed=seed, n_envs=n_envs, device=device,
-            progress=(lambda shape, m=method: progress(m, shape)) if progress else None,
-        )
+        if protocol == "sequential":
+            results, _, _ = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, n_envs=n_envs,
+                                              device=device)
+            if progress:
+                for shape in shapes:
+                    progress(method, shape)
+        else:
+            results, _ = evaluate_shapes(
+                make, shapes, config, steps=steps, seed=seed, n_envs=n_envs, device=device,
+                progress=(lambda shape, m=method: progress(m, shape)) if progress else None,
+            )
         table[method] = results + ([average_row(results)] if len(results) > 1 else [])
     return table
 
@@ -87,13 +96,8 @@ def to_markdown(table: dict[str, list[ShapeResult]], command: str) -> str:
     """M1, M2 (paper definition), collisions per method, then the paper's Table I for reference."""
     methods = list(table)
     shapes = [r.shape for r in table[methods[0]]]
-    lines = [f"Produced by `{command}`.", "", "Ours: M1 and M2 mean (std) over the steps; collisions = colliding pairs summed over the steps.", ""]
-    for title, cell in (
-        ("M1 coverage", lambda r: f"{r.m1_mean:.3f} ({r.m1_std:.3f})"),
-        ("M2 uniformity (variance of Voronoi counts)", lambda r: f"{r.m2_mean:.1f} ({r.m2_std:.1f})"),
-        ("M2 normalised", lambda r: f"{r.m2n_mean:.3f} ({r.m2n_std:.3f})"),
-        ("colliding pairs", lambda r: str(r.collisions)),
-    ):
+    lines = [f"Produced by `{command}`.", "", "Ours: M1 and M2 mean (std) over the steps; colliding pairs per step (mean over the steps, and over the last 100).", ""]
+    for title, cell in COLUMNS.items():
         lines += [f"### {title}", "", "| shape | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
         for i, shape in enumerate(shapes):
             lines.append(f"| {shape} | " + " | ".join(cell(table[m][i]) for m in methods) + " |")

@@ -102,7 +102,7 @@ class ConditionRow:
     label: str
     trials: int
     successes: int
-    success_rate: float
+    success_rate: float | None  # None: no trial of this condition completed
     ci_low: float
     ci_high: float
     generated: int  # trials that produced a checked bundle
@@ -136,6 +136,9 @@ class AblationReport:
         for r in self.rows:
             cost = "n/a" if r.cost_usd is None else f"{r.cost_usd:.2f}"
             paper = "" if r.paper_success_rate is None else f"{100 * r.paper_success_rate:.1f} %"
+            if r.success_rate is None:  # a failed trial is no result, not 0 %
+                lines.append(f"| {r.label} | 0 | no trial completed | - | - | - | - | - | {paper} |")
+                continue
             lines.append(
                 f"| {r.label} | {r.trials} | {100 * r.success_rate:.1f} % | {100 * r.ci_low:.1f}-{100 * r.ci_high:.1f} % | "
                 f"{r.generated} | {r.review_passed} | {r.prompt_tokens:,} / {r.completion_tokens:,} | {cost} | {paper} |"
@@ -193,7 +196,7 @@ def summarize(records: dict[tuple[str, int], dict], config: AblationConfig) -> l
                 label=LABELS[condition],
                 trials=n,
                 successes=k,
-                success_rate=k / n if n else 0.0,
+                success_rate=k / n if n else None,
                 ci_low=lo,
                 ci_high=hi,
                 generated=sum(r["generated"] for r in recs),

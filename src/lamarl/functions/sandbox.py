@@ -1,7 +1,7 @@
 """The safe loader for LLM-generated functions (prior policy ``robot_policy`` and sparse reward ``compute_reward``).
 
 Generated code is untrusted input. It is accepted only after layered checks
-(research notes: shared/research/llm_codegen.md §3 and "Recommendations"):
+(the design and its reasons: docs/sandbox.md):
 
 1. **AST allow-list** (:func:`validate_source`): allowed node types only; no imports, classes, decorators,
    ``try``/``with``/``match``/``global``/``async``; no name or string containing ``__``; attribute names from an

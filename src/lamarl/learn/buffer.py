@@ -1,6 +1,6 @@
 """Replay buffer of robot transitions: one row = one robot at one step (parameter sharing).
 
-Rows are sampled uniformly from the filled part. The authors' sampler differs (official_spec §B): it
+Rows are sampled uniformly from the filled part. The authors' sampler differs (docs/authors_code.md#replay-buffer): it
 draws from a fixed window of slots that ignores how much is filled, so early batches are mostly
 never-written zero rows, and slots are weighted triangularly. We do not reproduce that.
 """

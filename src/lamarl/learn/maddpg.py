@@ -3,7 +3,7 @@
 All robots share one actor and one local critic ``Q(o_i, a_i)``. The update reads top to bottom:
 sample -> target Q -> critic loss -> actor loss ``-Q + alpha ||a - a_prior||^2`` -> soft target update.
 Variants are parameters: ``alpha = 0`` is the no-prior ablation and MDR; ``prior_mask`` reproduces the
-authors' rule that skips rows whose prior is ~0 (official_spec §C.3).
+authors' rule that skips rows whose prior is ~0 (docs/authors_code.md#training).
 """
 
 from __future__ import annotations

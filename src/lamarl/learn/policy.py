@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from lamarl.errors import LamarlError
+from lamarl.errors import LamarlError, torch_load_problem
 from lamarl.learn.networks import Actor
 
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
@@ -79,7 +79,9 @@ def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
     except PolicyError:
         raise
     except Exception as exc:  # corrupt zip, wrong keys, wrong shapes, unpickling refused
-        raise PolicyError(f"policy file {str(path)!r} is corrupt or not a lamarl policy ({type(exc).__name__}: {exc})") from None
+        raise PolicyError(
+            f"policy file {str(path)!r} is corrupt or not a lamarl policy ({torch_load_problem(exc)})"
+        ) from None
     actor.eval()
     return actor, header
 
@@ -98,12 +100,48 @@ def resolve_policy(ref: str) -> Path:
     return path
 
 
+class Policy:
+    """A trained policy with the task settings it was trained with (observation layout included).
+
+    ``Policy`` is a controller (``policy(task) -> action``); ``make_task`` builds a task that gives the
+    observations it expects, so a user never has to know which layout a policy file needs."""
+
+    def __init__(self, actor: Actor, header: dict) -> None:
+        self.actor, self.header = actor, header
+        self._controller = ActorController(actor)
+
+    @property
+    def task_config(self):
+        """The training task's :class:`~lamarl.tasks.assembly.AssemblyConfig`, untruncated (``max_steps=None``)."""
+        from lamarl.tasks.assembly import AssemblyConfig
+
+        return AssemblyConfig.model_validate({**self.header["task"], "max_steps": None})
+
+    def make_task(self, n_envs: int = 1, device: str = "cpu", **overrides):
+        """An :class:`~lamarl.tasks.assembly.AssemblyTask` with the policy's settings; ``overrides`` replace
+        task fields (``shapes=("R",)``, ``n_robots=...``) but not the observation layout."""
+        from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
+
+        if "obs_layout" in overrides and overrides["obs_layout"] != self.task_config.obs_layout:
+            raise PolicyError(f"this policy needs obs_layout={self.task_config.obs_layout!r}")
+        cfg = AssemblyConfig.model_validate({**self.task_config.model_dump(), **overrides})
+        return AssemblyTask(cfg, n_envs=n_envs, device=device)
+
+    def __call__(self, task) -> torch.Tensor:
+        return self._controller(task)
+
+
+def load_policy(ref: str | Path) -> Policy:
+    """``"shipped"``, ``"shipped-authors"``, a run directory or a policy file -> :class:`Policy`."""
+    actor, header = load_policy_file(resolve_policy(str(ref)))
+    return Policy(actor, header)
+
+
 class ActorController:
     """A deterministic learned policy as a controller: ``task -> actor(task.observation())``."""
 
-    def __init__(self, actor: Actor, obs_dim: int | None = None) -> None:
+    def __init__(self, actor: Actor) -> None:
         self.actor = actor
-        self.obs_dim = obs_dim
 
     def __call__(self, task) -> torch.Tensor:
         obs = task.observation()

@@ -23,7 +23,7 @@ from typing import Callable, Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from lamarl.errors import ConfigError, LamarlError
+from lamarl.errors import ConfigError, LamarlError, torch_load_problem
 from lamarl.learn.buffer import ReplayBuffer
 from lamarl.learn.maddpg import MADDPG
 from lamarl.learn.policy import ActorController, PolicyError, atomic_torch_save, provenance, save_policy
@@ -43,11 +43,6 @@ class TrainingInterrupted(TrainingError):
     """Ctrl-C: a checkpoint was saved and the message says how to resume."""
 
     exit_code = 130
-
-
-def first_line(exc: BaseException) -> str:
-    """The first non-empty line of an exception message (torch's are many lines long)."""
-    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
 
 
 def claim_run_dir(path: Path, cfg: "TrainConfig", *, unique: bool = False) -> Path:
@@ -262,7 +257,7 @@ class Trainer:
                 state = torch.load(path, map_location=self.cfg.device, weights_only=True)
                 self.learner.load_state_dict(state["learner"])
             except Exception as exc:
-                errors.append(f"{path.name}: {type(exc).__name__}: {first_line(exc)}")
+                errors.append(f"{path.name}: {torch_load_problem(exc)}")
                 continue
             self.episode, self.iteration = int(state["episode"]), int(state["iteration"])
             self.updates = int(state.get("updates", self.iteration * self.cfg.updates_per_episode * self.cfg.envs))
@@ -401,7 +396,7 @@ class Trainer:
         for r in results:
             out[f"{r.shape}/m1"] = r.m1_mean
             out[f"{r.shape}/m2"] = r.m2_mean
-            out[f"{r.shape}/m2n"] = r.m2n_mean
+            out[f"{r.shape}/m2_official"] = r.m2_official_mean
             out[f"{r.shape}/collisions"] = r.collisions
         out["mean/m1"] = sum(r.m1_mean for r in results) / len(results)
         out["mean/m2"] = sum(r.m2_mean for r in results) / len(results)

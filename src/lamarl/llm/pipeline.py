@@ -14,7 +14,7 @@ Every problem of 3 and 4 goes back to the model as a repair round, at most ``max
 round is logged. ``review="human"`` shows the functions and the LLM's review and asks to accept, reject,
 edit or send back for repair.
 
-``protocol="official"`` reproduces the authors' two calls (official_spec §E) and their reply format, with
+``protocol="official"`` reproduces the authors' two calls (docs/authors_code.md#llm-pipeline) and their reply format, with
 their defects fixed where they are not protocol: JSON is read with ``json.loads``, a reply without the
 required blocks is asked again at most ``max_repairs`` times (the authors retried 5 times, then forever),
 there is no shared state between runs. As in their code, the review verdict is recorded but not acted on,

@@ -9,7 +9,7 @@ Two protocols:
 
 * ``stages`` (default, the paper's Fig. 2a): constraint analysis (the CoT questions, answered as JSON),
   function generation, review (JSON verdict), repair rounds;
-* ``official``: the authors' two calls (official_spec §E): one generation reply with "### Reasoning", a
+* ``official``: the authors' two calls (docs/authors_code.md#llm-pipeline): one generation reply with "### Reasoning", a
   python block with both functions and a json block ``{"key_task_sub_goal", "basic_capabilities"}``, then
   one review reply ``{"review_output": [{"is_policy_function_ok"}, {"is_reward_function_ok"}]}``.
 

@@ -1,6 +1,6 @@
 """Double-integrator disk robots with Hooke-law contacts and spring-damper walls.
 
-Matches the authors' environment (official_spec §D.3): mass 1, dt 0.1, body radius 0.035, robot-robot
+Matches the authors' environment (docs/authors_code.md#physics): mass 1, dt 0.1, body radius 0.035, robot-robot
 spring k 30 on overlap, walls at +-2.4 with spring 100 and damping 5, velocity clipped per component
 to +-0.8, semi-implicit Euler (v first, then p with the new v). No drag (the authors define one but
 never use it). Every tensor is batch-first: ``[n_envs, n_robots, 2]``.

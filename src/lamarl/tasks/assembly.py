@@ -7,7 +7,7 @@ Description:
 Radius convention (the paper's): ``r_avoid`` is a radius. Two robots collide when closer than
 ``2 * r_avoid``; a cell is occupied when a robot is within ``r_avoid`` of its centre. The authors' code
 calls the collision *distance* ``r_avoid`` (0.26) and occupies cells within ``r_avoid / 2``: their
-``r_avoid`` is twice ours (official_spec §F). ``r_sense`` means the same in both.
+``r_avoid`` is twice ours (docs/authors_code.md#shapes-and-r_avoid). ``r_sense`` means the same in both.
 
 Action Space:
     ``[n_envs, n_robots, 2]`` active force in ``[-1, 1]^2`` newtons (clipped by the task).
@@ -18,7 +18,7 @@ Observation Space (``obs_layout="paper"``, 6 + 4 n_hn + 2 n_hc = 190 numbers):
     robot (2: the nearest cell when outside the shape, zero inside); the positions relative to the robot of
     up to ``n_hc`` *unoccupied* cells within ``r_sense`` (2 each, a seeded random subset when more);
     missing entries are zero.
-    ``obs_layout="official"`` (192) follows the authors' code (official_spec §D.1): it adds the target's
+    ``obs_layout="official"`` (192) follows the authors' code (docs/authors_code.md#observation): it adds the target's
     relative velocity (``-v`` outside, 0 inside) after the target position, lists every sensed cell while
     the robot is outside the shape (unoccupied cells only once inside), and picks ``n_hc`` cells at evenly
     spaced ranks of the cell-index order instead of at random.
@@ -31,7 +31,7 @@ Starting State (``reset``):
     a random shape of ``shapes`` per environment, rotated by U(-pi, pi) and shifted by up to
     ``offset_range`` (less when the shape would leave the arena); robots uniform over the arena or in a
     2 m square around a random point (each with probability 1/2, ``init_mode="mixed"``), velocities
-    U(-init_speed, init_speed) per component (official_spec §D.6).
+    U(-init_speed, init_speed) per component (docs/authors_code.md#reset).
 
 Episode End:
     never terminated; truncated after ``max_steps`` steps.
@@ -173,7 +173,7 @@ class AssemblyTask:
             self._bank_mask[s, : region.n_cell] = True
         self._bank_cells = self._bank_cells.to(self.device)
         self._bank_mask = self._bank_mask.to(self.device)
-        self._bank_l_cell = torch.tensor([r.l_cell for r in self.regions], device=self.device)
+        self._bank_l_cell = torch.tensor([r.l_cell for r in self.regions], dtype=torch.float32, device=self.device)
         half = cfg.physics.arena_half
         self._bank_offset = torch.tensor(
             [max(0.0, min(cfg.offset_range, half - r.radius - 0.05)) for r in self.regions], device=self.device

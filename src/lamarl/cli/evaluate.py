@@ -1,0 +1,123 @@
+"""``lamarl eval``: any policy or controller on shapes, in the per-shape or the sequential protocol (Table I)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, check_shapes, emit_json, results_table, set_threads, stderr
+from lamarl.errors import ConfigError
+
+
+def write_media(runs, steps: int, r_avoid: float, *, png: Optional[Path], gif: Optional[Path], mp4: Optional[Path],
+                title: str, fps: float = 15) -> list[str]:
+    """Trajectory panels (one per shape) and an animation of env 0 of the rollouts that made the table.
+
+    ``runs``: ``[(rollout, regions)]``, one rollout per shape (per-shape protocol, the animation shows the
+    first) or a single rollout through ``regions`` in turn, ``steps`` each (sequential, the animation shows
+    the whole sequence)."""
+    import numpy as np
+
+    from lamarl.viz import animate, plot_trajectories
+
+    pos, vel, segments, frames = [], [], [], []
+    offset = 0
+    for run, regions in runs:
+        p = run.positions[:, 0].cpu().numpy()
+        pos.append(p)
+        vel.append(run.velocities[:, 0].cpu().numpy())
+        for k, region in enumerate(regions):
+            segments.append((offset + k * steps, offset + (k + 1) * steps, region.cells, region.l_cell, region.name))
+        frames.append([regions[min(t // steps, len(regions) - 1)] for t in range(p.shape[0])])
+        offset += p.shape[0]
+    written = []
+    if png:
+        written.append(str(plot_trajectories(np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, title=title)))
+    for video in (gif, mp4):
+        if video:
+            f = frames[0]
+            written.append(str(animate(pos[0], [r.cells for r in f], [r.l_cell for r in f], video, r_avoid,
+                                       title=title, fps=fps)))
+    return written
+
+
+def evaluate(
+    policy: Optional[str] = typer.Argument(None, help="run directory, policy file, 'shipped' or 'shipped-authors'"),
+    controller: Optional[str] = typer.Option(None, "--controller", help="evaluate meanshift | rule | random | prior instead"),
+    functions: Optional[str] = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
+    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands; image files allowed"),
+    protocol: str = typer.Option("per-shape", "--protocol", help="per-shape (each shape from a seeded random start) | sequential (one swarm assembles the shapes in turn, Table I / Fig. 5)"),
+    steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
+    seed: int = SeedOpt,
+    envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
+    robots: Optional[int] = typer.Option(None, "--robots", min=1, help="swarm size (default: the policy's, or 30)"),
+    png: Optional[Path] = typer.Option(None, "--png", help="trajectory panels of the table's rollouts (env 0)"),
+    gif: Optional[Path] = typer.Option(None, "--gif", help="animation (env 0): the first shape, or the whole sequence"),
+    fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second"),
+    device: str = DeviceOpt,
+    json_out: bool = JsonOpt,
+) -> None:
+    """The paper's table for one method: M1 / M2 mean (std) and colliding pairs per step, shape by shape."""
+    from lamarl.evaluate import PROTOCOLS, average_row, evaluate_sequence, evaluate_shapes
+    from lamarl.experiments.compare import method_controller
+    from lamarl.shapes import parse_shape_list
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    set_threads(device)
+    if (policy is None) == (controller is None):
+        raise ConfigError("give either a POLICY (run dir, file or 'shipped') or --controller, not both or neither")
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    bundle = None
+    if functions is not None:
+        from lamarl.functions.bundle import load_bundle
+
+        bundle = load_bundle(functions)
+    make, task_cfg = method_controller(policy or controller, bundle=bundle)
+    name = f"policy {policy}" if policy else controller
+    task_cfg = (task_cfg or AssemblyConfig()).model_copy(update={"max_steps": None})
+    if robots is not None:
+        task_cfg = AssemblyConfig.model_validate({**task_cfg.model_dump(), "n_robots": robots})
+    names = parse_shape_list(shapes)
+    check_shapes(names, task_cfg)
+    record = bool(png or gif)
+    reward_fn = bundle.reward if bundle is not None else None
+    with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=stderr) as bar:
+        if protocol == "per-shape":
+            job = bar.add_task("eval", total=len(names))
+            results, by_shape = evaluate_shapes(
+                make, names, task_cfg, steps=steps, seed=seed, n_envs=envs, device=device, reward_fn=reward_fn,
+                record=record, progress=lambda _: bar.advance(job),
+            )
+            runs = [(by_shape[r.shape], [_region(n, task_cfg)]) for r, n in zip(results, names)]
+        else:
+            job = bar.add_task("eval", total=len(names) * steps)
+            results, run, task = evaluate_sequence(
+                make, names, task_cfg, steps_per_shape=steps, seed=seed, n_envs=envs, device=device,
+                reward_fn=reward_fn, record=record, progress=lambda n: bar.advance(job, n),
+            )
+            runs = [(run, task.regions)]
+    rows = results + ([average_row(results)] if len(results) > 1 else [])
+    media = write_media(runs, steps, task_cfg.r_avoid, png=png, gif=gif, mp4=None, title=name, fps=fps) if record else []
+    if json_out:
+        emit_json({"method": name, "protocol": protocol, "steps": steps, "seed": seed, "envs": envs,
+                   "robots": task_cfg.n_robots, "results": [r.to_dict() for r in rows], "media": media})
+        return
+    Console().print(results_table(f"{name}: {protocol}, {steps} steps per shape, seed {seed}", rows,
+                                  show_reward=bundle is not None))
+    for m in media:
+        Console().print(f"wrote {m}")
+
+
+def _region(shape: str, cfg):
+    from lamarl.shapes import get_shape
+
+    return get_shape(shape, scaling=cfg.scaling, area=cfg.area, height=cfg.height, cell_size=cfg.cell_size)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("eval")(evaluate)
