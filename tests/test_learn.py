@@ -77,6 +77,10 @@ def test_presets_and_methods():
     mdr = tiny(method="mdr")
     assert mdr.functions == "mdr" and mdr.alpha == 0.0
     assert tiny(gamma=0.5).gamma == 0.5  # an explicit value beats the preset
+    tuned = tiny()  # the default
+    assert tuned.preset == "tuned" and (tuned.alpha, tuned.gamma, tuned.noise_start) == (0.15, 0.95, 0.9)
+    assert tuned.task.function_r_avoid == 0.13 and tuned.task.r_avoid == 0.1  # collisions still counted at 0.2 m
+    assert official.task.function_r_avoid is None and official.alpha == 0.015
     with pytest.raises(ConfigError, match="alpha > 0"):
         tiny(alpha=0.0)
     with pytest.raises(ValueError):
@@ -93,7 +97,7 @@ def test_training_is_deterministic(tmp_path):
     assert strip(read_csv(tmp_path / "a" / "progress.csv")) == strip(read_csv(tmp_path / "b" / "progress.csv"))
     assert a["final_eval"] != c["final_eval"]
     actor, header = load_policy_file(tmp_path / "a" / "policy.pt")
-    assert header["method"] == "lamarl" and actor.obs_dim == 192  # default preset: official
+    assert header["method"] == "lamarl" and actor.obs_dim == 192  # default preset: tuned (official layout)
     for name in ("config.json", "progress.csv", "eval.csv", "checkpoint.pt", "summary.json"):
         assert (tmp_path / "a" / name).is_file()
 
@@ -219,10 +223,10 @@ def test_official_noise_schedule_and_prior_warmup_are_the_authors():
 
 
 def test_trainer_applies_the_warmup_weight(tmp_path):
-    trainer = Trainer(tiny(episodes=1, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run")
+    trainer = Trainer(tiny(preset="official", episodes=1, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run")
     trainer.run()
     assert trainer.updates == 5 and trainer.learner.alpha == 0.15  # 5 updates, all inside the warm-up
-    trainer = Trainer(tiny(episodes=2, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run2")
+    trainer = Trainer(tiny(preset="official", episodes=2, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run2")
     trainer.run()
     assert trainer.updates == 10 and trainer.learner.alpha == 0.015  # updates 7.. use the regular weight
 
@@ -311,7 +315,7 @@ def test_train_options_for_layout_shapes_and_robots(tmp_path):
     assert cfg["task"]["shapes"] == ["L", "plus"] and cfg["task"]["n_robots"] == 12
     assert cfg["task"]["function_r_avoid"] == 0.13
     _, header = load_policy_file(tmp_path / "run" / "policy.pt")
-    assert header["obs_dim"] == 190 and header["functions"] == "paper" and header["preset"] == "official"
+    assert header["obs_dim"] == 190 and header["functions"] == "paper" and header["preset"] == "tuned"
     assert header["command"].startswith("lamarl train --episodes 1") and "git_commit" in header
     bad = lamarl_cli("train", "--obs-layout", "nope", "--out", tmp_path / "bad", timeout=60)
     assert bad.returncode == 2 and bad.stderr.startswith("error: --obs-layout")
@@ -328,3 +332,11 @@ def test_policy_file_sets_up_its_own_task():
     assert action.shape == (2, 30, 2) and task.observation().shape[-1] == policy.actor.obs_dim
     with pytest.raises(PolicyError, match="obs_layout"):
         policy.make_task(obs_layout="paper" if policy.task_config.obs_layout == "official" else "official")
+
+
+def test_the_readme_python_example_runs(capsys):
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    block = readme.split("## The Python API", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(block, "README.md", "exec"), {})
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[0].startswith("tensor(") and len(printed) == 2

@@ -103,7 +103,7 @@ def _parse_set(items: list[str]) -> tuple[dict, dict]:
 def train(
     method: str = typer.Option("lamarl", "--method", help="lamarl (prior + bundle reward) | no-prior | mdr"),
     functions: Optional[str] = typer.Option(None, "--functions", help="function bundle (default: paper; mdr for --method mdr)"),
-    preset: str = typer.Option("official", "--preset", help="official (authors' code; default, it trained the shipped policies) | paper (values stated in the paper)"),
+    preset: str = typer.Option("tuned", "--preset", help="tuned (the authors' code made collision-free, docs/study_collisions.md; default, it trained the shipped policies) | official (the authors' code) | paper (the values the paper states)"),
     episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="training episodes (default 3000)"),
     envs: int = typer.Option(8, "--envs", min=1, help="parallel environments"),
     seed: int = SeedOpt,

@@ -31,7 +31,7 @@ from lamarl.shapes import LETTERS
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 Method = Literal["lamarl", "no-prior", "mdr"]
-Preset = Literal["paper", "official"]
+Preset = Literal["paper", "official", "tuned"]
 METHODS: tuple[str, ...] = ("lamarl", "no-prior", "mdr")
 
 
@@ -73,7 +73,7 @@ class TrainConfig(BaseModel):
 
     method: Method = "lamarl"
     functions: str | None = Field(None, description="bundle: reward (and prior); default paper, or mdr for mdr")
-    preset: Preset = "official"
+    preset: Preset = "tuned"
     episodes: int = Field(3000, ge=1, description="training episodes (one swarm x episode_length steps)")
     episode_length: int = Field(200, ge=1)
     envs: int = Field(8, ge=1, description="environments simulated in parallel")
@@ -99,6 +99,9 @@ class TrainConfig(BaseModel):
     updates_per_episode: int = Field(20, ge=0)
     buffer_rows: int = Field(600_000, ge=1)
     obs_layout: Literal["paper", "official"] | None = None
+    function_r_avoid: float | None = Field(
+        None, gt=0, description="r_avoid handed to the generated prior and reward (m); unset: the task's r_avoid"
+    )
     precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = 0
     device: str = "cpu"
@@ -121,8 +124,10 @@ class TrainConfig(BaseModel):
             raise ConfigError("method 'lamarl' needs alpha > 0 (use --method no-prior for alpha = 0)")
         if self.task is None:
             self.task = AssemblyConfig(obs_layout=self.obs_layout, shapes=LETTERS, max_steps=self.episode_length)
-        elif self.task.obs_layout != self.obs_layout or self.task.max_steps != self.episode_length:
-            self.task = self.task.model_copy(update={"obs_layout": self.obs_layout, "max_steps": self.episode_length})
+        update = {"obs_layout": self.obs_layout, "max_steps": self.episode_length}
+        if self.function_r_avoid is not None and self.task.function_r_avoid is None:
+            update["function_r_avoid"] = self.function_r_avoid
+        self.task = self.task.model_copy(update=update)
         if self.buffer_rows < self.batch_size:
             raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")
         return self
@@ -147,6 +152,13 @@ PRESETS: dict[str, dict] = {
         noise_start=0.9, noise_end=0.5, noise_decay=0.9 / 3000, obs_layout="official",
     ),
 }
+
+
+# The authors' code with the two changes of docs/study_collisions.md, which make the policy collision-free:
+# a prior weight of 0.15 on ||a - a_prior||^2 (ten times the authors' 0.015; the paper does not state it)
+# and a safety margin in the generated functions, which are given r_avoid = 0.13 m, Mean-shift's equality
+# value for the default shapes, while collisions are still counted at 2 x 0.1 m.
+PRESETS["tuned"] = {**PRESETS["official"], "alpha": 0.15, "function_r_avoid": 0.13}
 
 
 def noise_at(cfg: TrainConfig, episode: int) -> float:
