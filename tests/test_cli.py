@@ -181,6 +181,7 @@ def test_avg_row_averages_every_column():
     from lamarl.evaluate import average_row, ShapeResult
 
     fields = dict(m1_std=0, m2_mean=0, m2_std=0, m2_official_mean=0, m2_official_std=0, collision_steps=0,
+                  m1_last_100=0, m2_last_100=0,
                   collisions_per_step_last_100=0, collisions_entry=0, collisions_edge=0, collisions_interior=0,
                   mean_reward=0, steps=300, n_envs=1)
     rows = [ShapeResult(shape="a", m1_mean=0.2, collisions=10, collisions_per_step=1.0, **fields),

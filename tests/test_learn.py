@@ -340,3 +340,30 @@ def test_the_readme_python_example_runs(capsys):
     exec(compile(block, "README.md", "exec"), {})
     printed = capsys.readouterr().out.splitlines()
     assert printed[0].startswith("tensor(") and len(printed) == 2
+
+
+@pytest.fixture(scope="module")
+def meanshift_rlt():
+    from lamarl.controllers import MeanShiftController
+    from lamarl.evaluate import average_row, evaluate_shapes
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    results, _ = evaluate_shapes(lambda task: MeanShiftController(), ["R", "L", "T"], AssemblyConfig(max_steps=None),
+                                 steps=300, seed=0, n_envs=2)
+    return average_row(results)
+
+
+@pytest.mark.parametrize("name", ["shipped", "shipped-authors"])
+def test_shipped_policy_quality_floor(name, meanshift_rlt):
+    """A regression of the shipped policies cannot land silently. Margins hold on any machine: measured here
+    (docs/study_collisions.md) the policies reach ~0.85 of Mean-shift's M1 and no collision once assembled."""
+    import lamarl
+    from lamarl.evaluate import average_row
+
+    policy = lamarl.load_policy(name)
+    results, _ = lamarl.evaluate_shapes(lambda task: policy, ["R", "L", "T"], policy.task_config, steps=300, seed=0,
+                                        n_envs=2)
+    avg = average_row(results)
+    assert avg.m1_mean >= 0.75 * meanshift_rlt.m1_mean
+    assert avg.collisions_per_step_last_100 <= 0.5  # assembled: at most one colliding pair in two steps
+    assert avg.collisions_per_step <= 6.0  # entry included (Mean-shift: ~1.5)

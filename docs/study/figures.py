@@ -2,8 +2,9 @@
 
     python docs/study/figures.py TABLE_JSON OUT_PNG [--labels a,b,...]
 
-One row of panels: M1, M2, colliding pairs per step (all steps and the last 100), and where the collisions
-happen (entry / edge / interior), averaged over the table's shapes, one bar per method.
+One row of panels: M1 (300 steps and the last 100), M2 of the last 100 steps, colliding pairs per step (all
+steps and the last 100), and where the collisions happen (entry / edge / interior), averaged over the table's
+shapes, one bar per method.
 """
 
 import argparse
@@ -27,12 +28,13 @@ def main() -> None:
     labels = args.labels.split(",") if args.labels else [Path(m).name for m in methods]
     avg = [doc["results"][m][-1] for m in methods]
     panels = [
-        ("M1 coverage (higher is better)", [a["m1_mean"] for a in avg]),
-        ("M2 variance of Voronoi counts (lower)", [a["m2_mean"] for a in avg]),
+        ("M1 coverage, 300 steps (higher is better)", [a["m1_mean"] for a in avg]),
+        ("M1, last 100 steps", [a["m1_last_100"] for a in avg]),
+        ("M2 (Voronoi variance), last 100 (lower)", [a["m2_last_100"] for a in avg]),
         ("colliding pairs / step (lower)", [a["collisions_per_step"] for a in avg]),
         ("... in the last 100 steps (lower)", [a["collisions_per_step_last_100"] for a in avg]),
     ]
-    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(4.2 * (len(panels) + 1), 3.6), dpi=110)
+    fig, axes = plt.subplots(1, len(panels) + 1, figsize=(3.6 * (len(panels) + 1), 3.8), dpi=110)
     for ax, (title, values) in zip(axes, panels):
         ax.barh(labels, values, color="tab:blue")
         ax.set_title(title, fontsize=9)

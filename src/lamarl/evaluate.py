@@ -57,6 +57,8 @@ class ShapeResult:
     collision_steps: float  # fraction of (step, env) with at least one collision
     collisions_per_step: float  # colliding pairs per step (mean over envs)
     collisions_per_step_last_100: float  # the same over the last 100 steps of the shape
+    m1_last_100: float  # M1 over the last 100 steps of the shape (the assembled swarm)
+    m2_last_100: float  # M2 over the last 100 steps of the shape
     collisions_entry: float  # colliding pairs summed over steps, by place (see the module docstring)
     collisions_edge: float
     collisions_interior: float
@@ -165,6 +167,8 @@ def summarize(name: str, run: Rollout, select: torch.Tensor | None = None) -> Sh
         collision_steps=float((cols > 0).double().mean()),
         collisions_per_step=float(cols.double().sum()) / max(steps.numel() * n_envs, 1),
         collisions_per_step_last_100=float(run.collisions[last].double().mean()) if last.numel() else 0.0,
+        m1_last_100=float(run.coverage[last].double().mean()) if last.numel() else 0.0,
+        m2_last_100=float(run.uniformity[last].double().mean()) if last.numel() else 0.0,
         collisions_entry=int(places[0]),
         collisions_edge=int(places[1]),
         collisions_interior=int(places[2]),
@@ -175,7 +179,8 @@ def summarize(name: str, run: Rollout, select: torch.Tensor | None = None) -> Sh
 
 
 _AVERAGED = ("m1_mean", "m1_std", "m2_mean", "m2_std", "m2_official_mean", "m2_official_std", "collisions",
-             "collision_steps", "collisions_per_step", "collisions_per_step_last_100", "collisions_entry",
+             "collision_steps", "collisions_per_step", "collisions_per_step_last_100", "m1_last_100",
+             "m2_last_100", "collisions_entry",
              "collisions_edge", "collisions_interior", "mean_reward")
 
 
@@ -192,7 +197,9 @@ COLUMNS: dict[str, Callable[[ShapeResult], str]] = {
     "M2 uniformity": lambda r: f"{r.m2_mean:.1f} ({r.m2_std:.1f})",
     "M2 authors' formula": lambda r: f"{r.m2_official_mean:.2f} ({r.m2_official_std:.2f})",
     "colliding pairs / step": lambda r: f"{r.collisions_per_step:.2f}",
-    "last 100 steps": lambda r: f"{r.collisions_per_step_last_100:.2f}",
+    "pairs / step, last 100": lambda r: f"{r.collisions_per_step_last_100:.2f}",
+    "M1, last 100": lambda r: f"{r.m1_last_100:.3f}",
+    "M2, last 100": lambda r: f"{r.m2_last_100:.1f}",
 }
 
 Protocol = Literal["per-shape", "sequential"]

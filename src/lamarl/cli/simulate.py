@@ -122,7 +122,9 @@ def demo(
         stderr.print("[demo] no shipped policy in this installation; showing Mean-shift only")
     command = f"lamarl demo --seed {seed} --steps {steps}"
     doc = {"command": command, "run_dir": str(directory), "shapes": shapes, "methods": {}, "media": []}
-    report = [f"Produced by `{command}` (30 robots, {steps} steps per shape, shapes in sequence).\n"]
+    from lamarl.provenance import machine
+
+    report = [f"Produced by `{command}` on {machine()} (30 robots, {steps} steps per shape, shapes in sequence).\n"]
     console = Console(stderr=json_out)
     for name, (make, config) in methods.items():
         stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")

@@ -96,7 +96,9 @@ def to_markdown(table: dict[str, list[ShapeResult]], command: str) -> str:
     """M1, M2 (paper definition), collisions per method, then the paper's Table I for reference."""
     methods = list(table)
     shapes = [r.shape for r in table[methods[0]]]
-    lines = [f"Produced by `{command}`.", "", "Ours: M1 and M2 mean (std) over the steps; colliding pairs per step (mean over the steps, and over the last 100).", ""]
+    from lamarl.provenance import machine
+
+    lines = [f"Produced by `{command}` on {machine()}.", "", "Ours: M1 and M2 mean (std) over the steps; colliding pairs per step (mean over the steps, and over the last 100).", ""]
     for title, cell in COLUMNS.items():
         lines += [f"### {title}", "", "| shape | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
         for i, shape in enumerate(shapes):

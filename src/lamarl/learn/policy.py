@@ -36,30 +36,6 @@ def atomic_torch_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def provenance() -> dict:
-    """How a file was produced: the command line and the git commit of the code (when in a checkout)."""
-    import subprocess
-    import sys
-
-    from lamarl import __version__
-
-    command = " ".join(["lamarl", *sys.argv[1:]]) if Path(sys.argv[0]).name in ("lamarl", "__main__.py") else None
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True,
-            timeout=5, check=True,
-        ).stdout.strip() or None
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=Path(__file__).resolve().parent,
-            capture_output=True, text=True, timeout=5, check=True,
-        ).stdout.strip()
-        if commit and dirty:
-            commit += "+dirty"
-    except (OSError, subprocess.SubprocessError):
-        commit = None
-    return {"command": command, "git_commit": commit, "lamarl_version": __version__}
-
-
 def save_policy(path: str | Path, actor: Actor, meta: dict) -> Path:
     path = Path(path)
     header = {"obs_dim": actor.obs_dim, "act_dim": actor.act_dim, **meta}

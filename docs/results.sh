@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Regenerates every table and figure of the README's "Results" section (about 6 minutes on 2 cores).
+# Run from the repository root in the installed environment: bash docs/results.sh
+set -euo pipefail
+METHODS=meanshift,shipped,shipped-authors,prior
+UNSEEN=docs/shapes/star.png,docs/shapes/ring.png,docs/shapes/arrow.png,docs/shapes/zigzag.png
+for protocol in per-shape sequential; do
+  lamarl experiment compare --methods "$METHODS" --shapes A..Z,plus --protocol "$protocol" --steps 300 --seed 0 \
+    -o "docs/table_i/$protocol" --json > /dev/null
+  lamarl experiment compare --methods "$METHODS" --shapes "$UNSEEN" --protocol "$protocol" --steps 300 --seed 0 \
+    -o "docs/table_i/unseen-$protocol" --json > /dev/null
+done
+python docs/study/figures.py docs/table_i/per-shape/table.json docs/table_i/per-shape.png
+python docs/study/figures.py docs/table_i/sequential/table.json docs/table_i/sequential.png
+lamarl eval shipped --protocol sequential --shapes R,L,plus,B,O,T --png docs/lamarl_trajectories.png > /dev/null
+lamarl eval --controller meanshift --protocol sequential --shapes R,L,plus,B,O,T --png docs/demo_trajectories.png > /dev/null
+echo "wrote docs/table_i/{per-shape,sequential,unseen-per-shape,unseen-sequential}/table.md and the figures"
