@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # Regenerates every table and figure of the README's "Results" section (about 6 minutes on 2 cores).
 # Run from the repository root in the installed environment: bash docs/results.sh
+# The committed tables were computed with 2 torch threads (--threads 2); float reductions, hence the last
+# digits of a chaotic swarm's metrics, depend on the thread count.
 set -euo pipefail
 METHODS=meanshift,shipped,shipped-authors,prior
 UNSEEN=docs/shapes/star.png,docs/shapes/ring.png,docs/shapes/arrow.png,docs/shapes/zigzag.png
 for protocol in per-shape sequential; do
   lamarl experiment compare --methods "$METHODS" --shapes A..Z,plus --protocol "$protocol" --steps 300 --seed 0 \
-    -o "docs/table_i/$protocol" --json > /dev/null
+    --threads 2 -o "docs/table_i/$protocol" --json > /dev/null
   lamarl experiment compare --methods "$METHODS" --shapes "$UNSEEN" --protocol "$protocol" --steps 300 --seed 0 \
-    -o "docs/table_i/unseen-$protocol" --json > /dev/null
+    --threads 2 -o "docs/table_i/unseen-$protocol" --json > /dev/null
 done
 python docs/study/figures.py docs/table_i/per-shape/table.json docs/table_i/per-shape.png
 python docs/study/figures.py docs/table_i/sequential/table.json docs/table_i/sequential.png

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from lamarl.cli.common import JsonOpt, emit_json, stderr
+from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
 from lamarl.errors import ConfigError
 from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
 
@@ -82,10 +82,13 @@ def compare_methods(
     seed: int = typer.Option(0, "--seed"),
     envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
     out: Optional[Path] = typer.Option(None, "-o", "--out", help="directory for table.md / table.json"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads (float reductions, hence digits, depend on it)"),
     json_out: bool = JsonOpt,
 ) -> None:
     """Table I side by side: each method on each shape (fixed pose), next to the paper's numbers."""
     from lamarl.evaluate import PROTOCOLS
+
+    set_threads("cpu", threads)
 
     if protocol not in PROTOCOLS:
         raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
@@ -98,7 +101,7 @@ def compare_methods(
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     directory = out or Path("runs") / f"assembly__compare__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     command = (f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --protocol {protocol} "
-               f"--steps {steps} --seed {seed} --envs {envs}")
+               f"--steps {steps} --seed {seed} --envs {envs} --threads {threads}")
     with Progress(TextColumn("[bold]compare"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   TextColumn("{task.fields[what]}"), console=stderr) as bar:
         job = bar.add_task("compare", total=len(names) * len(method_list), what="")
