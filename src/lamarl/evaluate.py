@@ -22,7 +22,7 @@ from typing import Callable, Iterable, Literal
 
 import torch
 
-from lamarl.metrics import coverage_rate, voronoi_uniformity, voronoi_uniformity_official
+from lamarl.metrics import coverage_rate, official_uniformity_of_counts, uniformity_of_counts, voronoi_counts
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 Controller = Callable[[AssemblyTask], torch.Tensor]
@@ -116,8 +116,9 @@ def rollout(
             if rim is None or not torch.equal(rim_shapes, task.shape_index):  # the target changed
                 rim, rim_shapes = boundary_cells(task.cells, task.cell_valid, task.l_cell), task.shape_index.clone()
             cov.append(coverage_rate(task.pos, task.cells, task.cell_valid, r_avoid))
-            uni.append(voronoi_uniformity(task.pos, task.cells, task.cell_valid))
-            unio.append(voronoi_uniformity_official(task.pos, task.cells, task.cell_valid))
+            counts = voronoi_counts(task.pos, task.cells, task.cell_valid)
+            uni.append(uniformity_of_counts(counts))
+            unio.append(official_uniformity_of_counts(counts))
             col.append(info["n_collision_pairs"])
             place.append(collision_places(task, rim))
             rew.append(reward.float().mean(-1))

@@ -43,13 +43,21 @@ def voronoi_counts(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Ten
 
 def voronoi_uniformity(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
     """M2 per env ``[E]``: population variance of the Voronoi cell counts (the paper's definition)."""
-    counts = voronoi_counts(pos, cells, cell_valid)
-    return counts.var(-1, unbiased=False)
+    return uniformity_of_counts(voronoi_counts(pos, cells, cell_valid))
 
 
 def voronoi_uniformity_official(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> torch.Tensor:
     """The authors' formula per env ``[E]``: ``(var(c) - min(c)) / (max(c) - min(c))``; 0 when all counts are equal."""
-    counts = voronoi_counts(pos, cells, cell_valid)
+    return official_uniformity_of_counts(voronoi_counts(pos, cells, cell_valid))
+
+
+def uniformity_of_counts(counts: torch.Tensor) -> torch.Tensor:
+    """M2 from Voronoi counts ``[E, N]`` (so a caller needing both variants counts once)."""
+    return counts.var(-1, unbiased=False)
+
+
+def official_uniformity_of_counts(counts: torch.Tensor) -> torch.Tensor:
+    """The authors' M2 formula from Voronoi counts ``[E, N]``."""
     lo, hi = counts.min(-1).values, counts.max(-1).values
     var = counts.var(-1, unbiased=False)
     span = hi - lo
