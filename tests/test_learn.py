@@ -81,6 +81,10 @@ def test_presets_and_methods():
     assert tuned.preset == "tuned" and (tuned.alpha, tuned.gamma, tuned.noise_start) == (0.15, 0.95, 0.9)
     assert tuned.task.function_r_avoid == 0.13 and tuned.task.r_avoid == 0.1  # collisions still counted at 0.2 m
     assert official.task.function_r_avoid is None and official.alpha == 0.015
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    robots = tiny(task=AssemblyConfig(n_robots=8, r_avoid=0.5, r_sense=0.9))  # the paper's real robots
+    assert robots.task.function_r_avoid == 0.65  # the margin scales with r_avoid, never below it
     with pytest.raises(ConfigError, match="alpha > 0"):
         tiny(alpha=0.0)
     with pytest.raises(ValueError):

@@ -100,8 +100,9 @@ class TrainConfig(BaseModel):
     updates_per_episode: int = Field(20, ge=0)
     buffer_rows: int = Field(600_000, ge=1)
     obs_layout: Literal["paper", "official"] | None = None
-    function_r_avoid: float | None = Field(
-        None, gt=0, description="r_avoid handed to the generated prior and reward (m); unset: the task's r_avoid"
+    function_margin: float | None = Field(
+        None, gt=0, description="the generated prior and reward get r_avoid x this (a safety margin; tuned: 1.3, "
+        "i.e. 0.13 m at the default 0.1 m); unset: the task's r_avoid. An explicit task.function_r_avoid wins",
     )
     precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = 0
@@ -126,8 +127,8 @@ class TrainConfig(BaseModel):
         if self.task is None:
             self.task = AssemblyConfig(obs_layout=self.obs_layout, shapes=LETTERS, max_steps=self.episode_length)
         update = {"obs_layout": self.obs_layout, "max_steps": self.episode_length}
-        if self.function_r_avoid is not None and self.task.function_r_avoid is None:
-            update["function_r_avoid"] = self.function_r_avoid
+        if self.function_margin is not None and self.task.function_r_avoid is None:  # scales with any r_avoid
+            update["function_r_avoid"] = round(self.function_margin * self.task.r_avoid, 12)
         self.task = self.task.model_copy(update=update)
         if self.buffer_rows < self.batch_size:
             raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")
@@ -157,9 +158,9 @@ PRESETS: dict[str, dict] = {
 
 # The authors' code with the two changes of docs/study_collisions.md, which make the policy collision-free:
 # a prior weight of 0.15 on ||a - a_prior||^2 (ten times the authors' 0.015; the paper does not state it)
-# and a safety margin in the generated functions, which are given r_avoid = 0.13 m, Mean-shift's equality
-# value for the default shapes, while collisions are still counted at 2 x 0.1 m.
-PRESETS["tuned"] = {**PRESETS["official"], "alpha": 0.15, "function_r_avoid": 0.13}
+# and a safety margin in the generated functions, which are given 1.3 r_avoid (0.13 m, Mean-shift's equality
+# value for the default shapes), while collisions are still counted at 2 r_avoid.
+PRESETS["tuned"] = {**PRESETS["official"], "alpha": 0.15, "function_margin": 1.3}
 
 
 def noise_at(cfg: TrainConfig, episode: int) -> float:
