@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from lamarl.functions.bundle import read_sources, resolve_bundle
-from lamarl.llm.judge import (
+from lamarl.functions.judge import (
     KAPPA_MIN,
     Judge,
     JudgeConfig,

@@ -19,7 +19,7 @@ from lamarl.cli import app
 from lamarl.errors import ConfigError
 from lamarl.learn.buffer import Batch, ReplayBuffer
 from lamarl.learn.maddpg import MADDPG
-from lamarl.learn.policy import PolicyError, load_policy_file
+from lamarl.learn.policy_file import PolicyError, load_policy_file
 from lamarl.learn.train import PRESETS, Trainer, TrainConfig, TrainingError, alpha_at, noise_at
 
 runner = CliRunner()

@@ -16,7 +16,7 @@ from lamarl.errors import ConfigError
 from lamarl.functions.bundle import sample_snapshots
 from lamarl.functions.sandbox import Limits
 from lamarl.llm.client import BudgetExceeded, Budget, OpenAICompatibleClient, RecordingClient, RetryPolicy
-from lamarl.llm.judge import Judge, JudgeConfig
+from lamarl.functions.judge import Judge, JudgeConfig
 from lamarl.llm.pipeline import SandboxChecker
 from lamarl.experiments.prompt_ablation import AblationConfig, run_prompt_ablation, wilson_interval
 

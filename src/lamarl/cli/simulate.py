@@ -108,7 +108,7 @@ def demo(
     into a run directory."""
     from lamarl.controllers import make_controller
     from lamarl.evaluate import evaluate_sequence
-    from lamarl.learn.policy import SHIPPED_POLICY, ActorController, load_policy_file
+    from lamarl.learn.policy_file import SHIPPED_POLICY, ActorController, load_policy_file
     from lamarl.tasks.assembly import AssemblyConfig
 
     set_threads("cpu")

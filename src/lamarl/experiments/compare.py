@@ -44,7 +44,7 @@ def method_controller(method: str, bundle_name: str = "paper", bundle=None) -> t
 
     The task config of a trained policy is the one it was trained with (its observation layout included)."""
     from lamarl.controllers import CONTROLLERS, make_controller
-    from lamarl.learn.policy import ActorController, load_policy_file, resolve_policy
+    from lamarl.learn.policy_file import ActorController, load_policy_file, resolve_policy
     from lamarl.tasks.assembly import AssemblyConfig
 
     if method in CONTROLLERS:

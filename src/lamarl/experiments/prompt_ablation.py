@@ -2,7 +2,7 @@
 the basic APIs (1), without the CoT (2), and without both, over N trials each.
 
 Each trial is one generation (:mod:`lamarl.llm.pipeline`, ``sample`` = the trial index, so every trial is
-an independent sample with its own cache key) judged automatically by :class:`lamarl.llm.judge.Judge`:
+an independent sample with its own cache key) judged automatically by :class:`lamarl.functions.judge.Judge`:
 a trial succeeds when it produced a bundle and that bundle is behaviourally consistent with the
 reference. The paper ran the authors' protocol (one generation call, one review call), so that is the
 default here; ``protocol="stages"`` measures our pipeline with its repair loop instead.
@@ -128,7 +128,7 @@ class AblationReport:
     def markdown(self) -> str:
         lines = [
             f"Prompt ablation: {self.config['model']}, protocol {self.config['protocol']}, "
-            "success judged automatically (lamarl.llm.judge); 95 % Wilson intervals.",
+            "success judged automatically (lamarl.functions.judge); 95 % Wilson intervals.",
             "",
             "| case | trials | success | 95 % CI | bundles | review passed | tokens (prompt / completion) | cost (USD) | paper |",
             "|---|---|---|---|---|---|---|---|---|",
@@ -236,7 +236,7 @@ def run_prompt_ablation(
     records = _read_results(results_path)
     todo = [(c, t) for c in config.conditions for t in range(config.trials) if (c, t) not in records]
     if judge is None:
-        from lamarl.llm.judge import Judge
+        from lamarl.functions.judge import Judge
 
         judge = Judge(definition.reference_bundle)
     checker = checker or SandboxChecker()

@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from lamarl.errors import ConfigError, LamarlError, torch_load_problem
 from lamarl.learn.buffer import ReplayBuffer
 from lamarl.learn.maddpg import MADDPG
-from lamarl.learn.policy import ActorController, PolicyError, atomic_torch_save, save_policy
+from lamarl.learn.policy_file import ActorController, PolicyError, atomic_torch_save, save_policy
 from lamarl.provenance import provenance
 from lamarl.shapes import LETTERS
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask

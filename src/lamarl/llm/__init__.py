@@ -1,9 +1,10 @@
 """LLM-aided function generation: prompts from versioned parts, a provider-agnostic client with logging,
-caching and replay, the four-stage pipeline with its repair loop, and the behavioural judge.
+caching and replay, and the four-stage pipeline with its repair loop.
 
 Data flow: :mod:`tasks` (what the task is) -> :mod:`prompts` (what the model is asked) -> :mod:`client`
 (how it is asked, logged and replayed) -> :mod:`parse` (what the reply holds) -> :mod:`pipeline` (stages,
-checks, repairs, bundle) -> :mod:`judge` (is the bundle behaviourally the paper's?).
+checks, repairs, bundle). Whether a bundle is behaviourally the paper's is judged beside the bundles,
+in :mod:`lamarl.functions.judge`, which holds no LLM code.
 """
 
 from lamarl.llm.client import (
