@@ -20,7 +20,8 @@ from lamarl.errors import ConfigError
 from lamarl.learn.buffer import Batch, ReplayBuffer
 from lamarl.learn.maddpg import MADDPG
 from lamarl.learn.policy_file import PolicyError, load_policy_file
-from lamarl.learn.train import PRESETS, Trainer, TrainConfig, TrainingError, alpha_at, noise_at
+from lamarl.learn.config import alpha_at, noise_at, preset_values
+from lamarl.learn.train import Trainer, TrainConfig, TrainingError
 
 runner = CliRunner()
 TINY = dict(episodes=4, envs=2, episode_length=10, batch_size=32, updates_per_episode=2, eval_every=4,
@@ -106,9 +107,18 @@ def test_training_is_deterministic(tmp_path):
         assert (tmp_path / "a" / name).is_file()
 
 
+class NaNRewardBundle:
+    """Stands for a bundle whose reward went NaN at run time."""
+
+    has_prior = False
+
+    def reward(self, task):
+        return torch.full((task.n_envs, task.config.n_robots), float("nan"))
+
+
 def test_nan_reward_stops_the_run_and_keeps_a_checkpoint(tmp_path):
-    nan_reward = lambda obs, act, next_obs: torch.full(obs.shape[:2], float("nan"))
-    trainer = Trainer(tiny(method="no-prior"), tmp_path / "run", reward_model=nan_reward)
+    trainer = Trainer(tiny(method="no-prior"), tmp_path / "run")
+    trainer.bundle = NaNRewardBundle()
     with pytest.raises(TrainingError, match="reward is NaN"):
         trainer.run()
     assert (tmp_path / "run" / "checkpoint.pt").is_file()
@@ -224,6 +234,20 @@ def test_official_noise_schedule_and_prior_warmup_are_the_authors():
     assert noise_at(paper, 0) == noise_at(paper, 2999) == 0.1
     assert alpha_at(paper, 0) == paper.alpha
     assert alpha_at(tiny(method="no-prior"), 0) == 0.0
+
+
+def test_presets_are_the_documented_values_and_explicit_fields_win():
+    official, tuned, paper = (preset_values(p) for p in ("official", "tuned", "paper"))
+    assert official["gamma"] == 0.95 and paper["gamma"] == 0.99 and official["obs_layout"] == "official"
+    assert (official["epsilon"], paper["epsilon"]) == (0.1, 0.6)
+    # tuned = the authors' code + a 10x prior weight + the functions' 1.3 r_avoid safety margin
+    changed = {k for k in tuned if tuned[k] != official.get(k)}
+    assert changed == {"alpha", "function_margin"} and tuned["alpha"] == 0.15 and tuned["function_margin"] == 1.3
+    cfg = TrainConfig(preset="paper", gamma=0.9)
+    assert cfg.gamma == 0.9 and cfg.epsilon == 0.6 and cfg.task.obs_layout == "paper"
+    assert TrainConfig(preset="official").function_margin is None
+    with pytest.raises(ConfigError, match="unknown method 'nope'"):
+        TrainConfig(method="nope")
 
 
 def test_trainer_applies_the_warmup_weight(tmp_path):

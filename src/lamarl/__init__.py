@@ -25,11 +25,11 @@ _EXPORTS = {
     "Policy": "lamarl.learn.policy_file",
     "MeanShiftController": "lamarl.controllers",
     "RuleController": "lamarl.controllers",
-    "make_controller": "lamarl.controllers",
+    "make_controller": "lamarl.methods",
     "evaluate_shapes": "lamarl.evaluate",
     "evaluate_sequence": "lamarl.evaluate",
     "ShapeResult": "lamarl.evaluate",
-    "TrainConfig": "lamarl.learn.train",
+    "TrainConfig": "lamarl.learn.config",
     "Trainer": "lamarl.learn.train",
 }
 __all__ = ["__version__", *_EXPORTS]

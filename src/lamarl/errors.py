@@ -38,3 +38,15 @@ def torch_load_problem(exc: BaseException) -> str:
     if "PytorchStreamReader" in text or "zip archive" in text or isinstance(exc, EOFError):
         return "truncated or damaged archive"
     return f"{type(exc).__name__}: {first_line(exc)}"
+
+
+def validation_message(exc: Exception, limit: int = 1) -> str:
+    """``where: what`` for the first ``limit`` problems of a pydantic validation error, on one line
+    (any other exception: its message)."""
+    if not hasattr(exc, "errors"):
+        return str(exc)
+    parts = []
+    for problem in exc.errors()[:limit]:
+        where = ".".join(str(x) for x in problem["loc"]) or "(top level)"
+        parts.append(f"{where}: {problem['msg']}")
+    return "; ".join(parts)

@@ -151,3 +151,31 @@ def plot_curves(xs: Sequence[float], panels: dict[str, dict[str, Sequence[float]
         ax.legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def write_media(runs, steps: int, r_avoid: float, *, png: Path | None, gif: Path | None, mp4: Path | None,
+                title: str, fps: float = 15) -> list[str]:
+    """Trajectory panels (one per shape) and an animation of env 0 of the rollouts that made the table.
+
+    ``runs``: ``[(rollout, regions)]``, one rollout per shape (per-shape protocol, the animation shows the
+    first) or a single rollout through ``regions`` in turn, ``steps`` each (sequential, the animation shows
+    the whole sequence)."""
+    pos, vel, segments, frames = [], [], [], []
+    offset = 0
+    for run, regions in runs:
+        p = run.positions[:, 0].cpu().numpy()
+        pos.append(p)
+        vel.append(run.velocities[:, 0].cpu().numpy())
+        for k, region in enumerate(regions):
+            segments.append((offset + k * steps, offset + (k + 1) * steps, region.cells, region.l_cell, region.name))
+        frames.append([regions[min(t // steps, len(regions) - 1)] for t in range(p.shape[0])])
+        offset += p.shape[0]
+    written = []
+    if png:
+        written.append(str(plot_trajectories(np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, title=title)))
+    for video in (gif, mp4):
+        if video:
+            f = frames[0]
+            written.append(str(animate(pos[0], [r.cells for r in f], [r.l_cell for r in f], video, r_avoid,
+                                       title=title, fps=fps)))
+    return written

@@ -11,7 +11,7 @@ import sys
 import typer
 from pydantic import ValidationError
 
-from lamarl.errors import LamarlError
+from lamarl.errors import LamarlError, validation_message
 
 app = typer.Typer(
     name="lamarl",
@@ -23,19 +23,10 @@ app = typer.Typer(
 
 
 def _register_all() -> None:
-    from lamarl.cli import functions, shapes, simulate
+    from lamarl.cli import demo, evaluate, experiment, functions, generate, shapes, simulate, train
 
-    shapes.register(app)
-    simulate.register(app)
-    functions.register(app)
-    for optional in ("train", "evaluate", "generate", "experiment"):
-        try:
-            module = __import__(f"lamarl.cli.{optional}", fromlist=["register"])
-        except ModuleNotFoundError as exc:
-            if exc.name != f"lamarl.cli.{optional}":
-                raise
-            continue
-        module.register(app)
+    for command in (shapes, simulate, functions, train, evaluate, generate, demo, experiment):
+        command.register(app)
 
 
 _register_all()
@@ -72,9 +63,7 @@ def main() -> None:
         print(f"error: {exc}", file=sys.stderr)
         raise SystemExit(getattr(exc, "exit_code", 2)) from None
     except ValidationError as exc:  # a config model refused a value
-        first = exc.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        print(f"error: invalid value for {where}: {first['msg']}", file=sys.stderr)
+        print(f"error: invalid value for {validation_message(exc)}", file=sys.stderr)
         raise SystemExit(2) from None
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -13,7 +13,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from lamarl.errors import ConfigError
+from lamarl.errors import ConfigError, validation_message
 from lamarl.tasks.assembly import AssemblyConfig
 
 stderr = Console(stderr=True)
@@ -33,15 +33,7 @@ def task_config(robots: int, r_avoid: float, r_sense: float, scaling: str, **ext
     try:
         return AssemblyConfig(n_robots=robots, r_avoid=r_avoid, r_sense=r_sense, scaling=scaling, **extra)
     except ValueError as exc:  # pydantic validation error -> one line
-        raise ConfigError(pydantic_message(exc)) from None
-
-
-def pydantic_message(exc: ValueError) -> str:
-    """One line for a pydantic validation error (or any ValueError)."""
-    if not hasattr(exc, "errors"):
-        return str(exc)
-    first = exc.errors()[0]
-    return f"invalid option {'.'.join(map(str, first['loc']))}: {first['msg']}"
+        raise ConfigError(f"invalid option {validation_message(exc)}") from None
 
 
 def check_shapes(names: list[str], cfg: AssemblyConfig) -> None:
@@ -58,14 +50,6 @@ def set_threads(device: str, threads: int = 1) -> None:
     """1 torch thread on CPU by default (the machine is shared; see the benchmarks)."""
     if device == "cpu":
         torch.set_num_threads(threads)
-
-
-def run_dir(task: str, method: str, seed: int, out: Optional[Path], root: Path = Path("runs"), create: bool = True) -> Path:
-    """``runs/<task>__<method>__<seed>__<time>/`` unless ``out`` names one (created unless ``create=False``)."""
-    path = out or root / f"{task}__{method}__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
-    if create:
-        path.mkdir(parents=True, exist_ok=True)
-    return path
 
 
 def emit_json(doc: dict) -> None:

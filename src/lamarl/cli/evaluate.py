@@ -11,43 +11,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, check_shapes, emit_json, results_table, set_threads, stderr
 from lamarl.errors import ConfigError
-
-
-def write_media(runs, steps: int, r_avoid: float, *, png: Optional[Path], gif: Optional[Path], mp4: Optional[Path],
-                title: str, fps: float = 15) -> list[str]:
-    """Trajectory panels (one per shape) and an animation of env 0 of the rollouts that made the table.
-
-    ``runs``: ``[(rollout, regions)]``, one rollout per shape (per-shape protocol, the animation shows the
-    first) or a single rollout through ``regions`` in turn, ``steps`` each (sequential, the animation shows
-    the whole sequence)."""
-    import numpy as np
-
-    from lamarl.viz import animate, plot_trajectories
-
-    pos, vel, segments, frames = [], [], [], []
-    offset = 0
-    for run, regions in runs:
-        p = run.positions[:, 0].cpu().numpy()
-        pos.append(p)
-        vel.append(run.velocities[:, 0].cpu().numpy())
-        for k, region in enumerate(regions):
-            segments.append((offset + k * steps, offset + (k + 1) * steps, region.cells, region.l_cell, region.name))
-        frames.append([regions[min(t // steps, len(regions) - 1)] for t in range(p.shape[0])])
-        offset += p.shape[0]
-    written = []
-    if png:
-        written.append(str(plot_trajectories(np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, title=title)))
-    for video in (gif, mp4):
-        if video:
-            f = frames[0]
-            written.append(str(animate(pos[0], [r.cells for r in f], [r.l_cell for r in f], video, r_avoid,
-                                       title=title, fps=fps)))
-    return written
+from lamarl.methods import CONTROLLERS, choices
 
 
 def evaluate(
     policy: Optional[str] = typer.Argument(None, help="run directory, policy file, 'shipped' or 'shipped-authors'"),
-    controller: Optional[str] = typer.Option(None, "--controller", help="evaluate meanshift | rule | random | prior instead"),
+    controller: Optional[str] = typer.Option(None, "--controller", help=f"evaluate a controller instead: {choices(CONTROLLERS)}"),
     functions: Optional[str] = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
     shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands; image files allowed"),
     protocol: str = typer.Option("per-shape", "--protocol", help="per-shape (each shape from a seeded random start) | sequential (one swarm assembles the shapes in turn, Table I / Fig. 5)"),
@@ -63,9 +32,10 @@ def evaluate(
 ) -> None:
     """The paper's table for one method: M1 / M2 mean (std) and colliding pairs per step, shape by shape."""
     from lamarl.evaluate import PROTOCOLS, average_row, evaluate_sequence, evaluate_shapes
-    from lamarl.experiments.compare import method_controller
+    from lamarl.methods import resolve
     from lamarl.shapes import parse_shape_list
     from lamarl.tasks.assembly import AssemblyConfig
+    from lamarl.viz import write_media
 
     set_threads(device)
     if (policy is None) == (controller is None):
@@ -77,7 +47,7 @@ def evaluate(
         from lamarl.functions.bundle import load_bundle
 
         bundle = load_bundle(functions)
-    make, task_cfg = method_controller(policy or controller, bundle=bundle)
+    make, task_cfg = resolve(policy or controller, bundle=bundle)
     name = f"policy {policy}" if policy else controller
     task_cfg = (task_cfg or AssemblyConfig()).model_copy(update={"max_steps": None})
     if robots is not None:

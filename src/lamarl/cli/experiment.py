@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +9,7 @@ import typer
 
 from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
 from lamarl.errors import ConfigError
+from lamarl.runs import default_run_dir
 from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
 
 experiment_app = typer.Typer(help="The paper's experiments (compare: Table I; prompt-ablation: Table II).", no_args_is_help=True)
@@ -49,7 +49,7 @@ def prompt_ablation(
         price_prompt_per_mtok=price_prompt,
         price_completion_per_mtok=price_completion,
     )
-    out = out or Path("runs") / f"assembly__prompt-ablation__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    out = out or default_run_dir("assembly", "prompt-ablation")
     client = open_client(
         config.model,
         out,
@@ -99,7 +99,7 @@ def compare_methods(
 
     names = parse_shape_list(shapes)
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
-    directory = out or Path("runs") / f"assembly__compare__{seed}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    directory = out or default_run_dir("assembly", "compare", seed)
     command = (f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --protocol {protocol} "
                f"--steps {steps} --seed {seed} --envs {envs} --threads {threads}")
     with Progress(TextColumn("[bold]compare"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
@@ -122,8 +122,7 @@ def curves(
     labels: Optional[str] = typer.Option(None, "--labels", help="comma list of names, one per run"),
 ) -> None:
     """Learning curves of several runs on one figure (e.g. with / without the prior: the paper's Fig. 6)."""
-    import csv
-
+    from lamarl.learn.run_log import read_eval_log
     from lamarl.viz import plot_curves
 
     names = [x.strip() for x in labels.split(",")] if labels else [r.name for r in runs]
@@ -132,15 +131,13 @@ def curves(
     panels: dict[str, dict[str, list[float]]] = {"mean M1 over eval shapes": {}, "colliding pairs (mean over eval shapes)": {}}
     xs: list[float] = []
     for run, name in zip(runs, names):
-        path = run / "eval.csv"
-        if not path.is_file():
+        rows = read_eval_log(run)
+        if not rows:
             raise ConfigError(f"{str(run)!r} has no eval.csv (not a training run, or no evaluation yet)")
-        with open(path) as fh:
-            rows = list(csv.DictReader(fh))
-        episodes = [float(r["episode"]) for r in rows]
+        episodes = [r["episode"] for r in rows]
         xs = episodes if len(episodes) > len(xs) else xs
-        panels["mean M1 over eval shapes"][name] = [float(r["mean/m1"]) for r in rows]
-        panels["colliding pairs (mean over eval shapes)"][name] = [float(r["mean/collisions"]) for r in rows]
+        panels["mean M1 over eval shapes"][name] = [r["mean/m1"] for r in rows]
+        panels["colliding pairs (mean over eval shapes)"][name] = [r["mean/collisions"] for r in rows]
     plot_curves(xs, panels, out, "training episode")
     typer.echo(f"wrote {out}")
 

@@ -8,13 +8,13 @@ The bundle directory is also the run directory: ``policy.py``, ``reward.py``, ``
 
 from __future__ import annotations
 
-from datetime import datetime
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from lamarl.cli.common import JsonOpt, emit_json, stderr
+from lamarl.runs import default_run_dir
 
 ModelOpt = typer.Option(None, "--model", envvar="LAMARL_LLM_MODEL", help="model name (or $LAMARL_LLM_MODEL)")
 BaseUrlOpt = typer.Option(
@@ -61,7 +61,7 @@ def generate(
         sample=sample,
         temperature=temperature,
     )
-    out = out or Path("runs") / f"{task}__generate__{sample}__{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    out = out or default_run_dir(task, "generate", sample)
     client = open_client(
         model or "",
         out,

@@ -1,8 +1,7 @@
-"""``lamarl simulate`` (any controller, shapes in sequence as in Fig. 5) and ``lamarl demo``."""
+"""``lamarl simulate``: any controller, on shapes in sequence as in Fig. 5."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
@@ -11,11 +10,11 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from lamarl.cli.common import (
-    DeviceOpt, JsonOpt, RAvoidOpt, RobotsOpt, RSenseOpt, ScalingOpt, SeedOpt, emit_json, markdown_table,
-    check_shapes, results_table, run_dir, set_threads, stderr, task_config,
+    DeviceOpt, JsonOpt, RAvoidOpt, RobotsOpt, RSenseOpt, ScalingOpt, SeedOpt, emit_json,
+    check_shapes, results_table, set_threads, stderr, task_config,
 )
-from lamarl.cli.evaluate import write_media
 from lamarl.errors import ConfigError
+from lamarl.methods import CONTROLLERS, choices
 
 
 def run_sequence(
@@ -23,16 +22,15 @@ def run_sequence(
     functions: Optional[str] = None, record: bool = False,
 ):
     """Evaluate a controller on shapes in turn; returns (results, rollout, task, seconds)."""
-    from lamarl.controllers import make_controller
     from lamarl.evaluate import evaluate_sequence
+    from lamarl.methods import controller_method, make_controller
 
     bundle = None
     if functions is not None:
         from lamarl.functions.bundle import load_bundle
 
         bundle = load_bundle(functions)
-    elif controller_name == "prior":
-        raise ConfigError("--controller prior needs --functions BUNDLE (a bundled name or a directory)")
+    controller_method(controller_name)  # an unknown name fails before a bundle is asked for
     controller = make_controller(controller_name, bundle)
     check_shapes(shapes, config)
     with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
@@ -47,7 +45,7 @@ def run_sequence(
 
 
 def simulate(
-    controller: str = typer.Option("meanshift", "--controller", help="meanshift | rule | random | prior"),
+    controller: str = typer.Option("meanshift", "--controller", help=choices(CONTROLLERS)),
     shape: List[str] = typer.Option(["R"], "--shape", help="target shape; repeat for a sequence (Fig. 5)"),
     robots: int = RobotsOpt,
     r_avoid: float = RAvoidOpt,
@@ -66,6 +64,8 @@ def simulate(
     json_out: bool = JsonOpt,
 ) -> None:
     """Run a controller on one or more shapes in sequence and print M1 / M2 per shape."""
+    from lamarl.viz import write_media
+
     set_threads(device)
     if gif and gif.suffix.lower() != ".gif":
         raise ConfigError(f"--gif path must end in .gif, got {gif.name!r}")
@@ -97,52 +97,5 @@ def simulate(
         console.print(f"wrote {m}")
 
 
-def demo(
-    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__demo__<seed>__<time>)"),
-    seed: int = SeedOpt,
-    steps: int = typer.Option(200, "--steps", min=1, help="steps per shape"),
-    json_out: bool = JsonOpt,
-) -> None:
-    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift and the shipped LAMARL
-    policy assemble the letters L-A-M-A-R-L in turn; writes trajectory PNGs, GIFs and a metrics table
-    into a run directory."""
-    from lamarl.controllers import make_controller
-    from lamarl.evaluate import evaluate_sequence
-    from lamarl.learn.policy_file import SHIPPED_POLICY, ActorController, load_policy_file
-    from lamarl.tasks.assembly import AssemblyConfig
-
-    set_threads("cpu")
-    shapes = list("LAMARL")  # the swarm spells the project name
-    directory = run_dir("assembly", "demo", seed, out)
-    methods = {"meanshift": (lambda task: make_controller("meanshift"), task_config(30, 0.1, 0.4, "area"))}
-    if SHIPPED_POLICY.is_file():
-        actor, header = load_policy_file(SHIPPED_POLICY)
-        methods["lamarl"] = (lambda task: ActorController(actor), AssemblyConfig.model_validate(header["task"]))
-    else:
-        stderr.print("[demo] no shipped policy in this installation; showing Mean-shift only")
-    command = f"lamarl demo --seed {seed} --steps {steps}"
-    doc = {"command": command, "run_dir": str(directory), "shapes": shapes, "methods": {}, "media": []}
-    from lamarl.provenance import machine
-
-    report = [f"Produced by `{command}` on {machine()} (30 robots, {steps} steps per shape, shapes in sequence).\n"]
-    console = Console(stderr=json_out)
-    for name, (make, config) in methods.items():
-        stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")
-        results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
-        doc["media"] += write_media([(run, task.regions)], steps, config.r_avoid,
-                                    png=directory / f"{name}_trajectories.png", gif=directory / f"{name}.gif",
-                                    mp4=None, title=name)
-        doc["methods"][name] = [r.to_dict() for r in results]
-        report.append(f"## {name}\n\n{markdown_table(results)}")
-        console.print(results_table(name, results))
-    (directory / "metrics.md").write_text("\n".join(report))
-    (directory / "metrics.json").write_text(json.dumps(doc, indent=2))
-    if json_out:
-        emit_json(doc)
-        return
-    console.print(f"run directory: {directory}")
-
-
 def register(app: typer.Typer) -> None:
     app.command("simulate")(simulate)
-    app.command("demo")(demo)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import sys
-from datetime import datetime
 from pathlib import Path
 from typing import Optional
 
@@ -12,8 +11,9 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, emit_json, pydantic_message, set_threads, stderr
-from lamarl.errors import ConfigError
+from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
+from lamarl.errors import ConfigError, validation_message
+from lamarl.runs import default_run_dir
 
 
 def _progress_bar() -> Progress:
@@ -61,23 +61,18 @@ def _run(trainer, json_out: bool, log_every: int = 50) -> dict:
 
 def write_learning_curves(directory: Path) -> Optional[Path]:
     """``learning_curves.png`` from the run's ``eval.csv``: M1, M2 and collisions of each evaluation shape."""
-    import csv
-
+    from lamarl.learn.run_log import read_eval_log
     from lamarl.viz import plot_curves
 
-    path = directory / "eval.csv"
-    if not path.is_file():
-        return None
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
+    rows = read_eval_log(directory)
     if len(rows) < 2:
         return None
-    episodes = [float(r["episode"]) for r in rows]
+    episodes = [r["episode"] for r in rows]
     shapes = sorted({k.split("/")[0] for k in rows[0] if k.endswith("/m1") and not k.startswith("mean")})
     panels = {
-        "coverage M1": {s: [float(r[f"{s}/m1"]) for r in rows] for s in shapes},
-        "uniformity M2 (variance)": {s: [float(r[f"{s}/m2"]) for r in rows] for s in shapes},
-        "colliding pairs (sum over eval steps)": {s: [float(r[f"{s}/collisions"]) for r in rows] for s in shapes},
+        "coverage M1": {s: [r[f"{s}/m1"] for r in rows] for s in shapes},
+        "uniformity M2 (variance)": {s: [r[f"{s}/m2"] for r in rows] for s in shapes},
+        "colliding pairs (sum over eval steps)": {s: [r[f"{s}/collisions"] for r in rows] for s in shapes},
     }
     return plot_curves(episodes, panels, directory / "learning_curves.png", "training episode")
 
@@ -100,71 +95,75 @@ def _parse_set(items: list[str]) -> tuple[dict, dict]:
     return top, task
 
 
+def _opt(name: str, flag: str, **kw):
+    """An option whose default and help come from :class:`~lamarl.learn.config.TrainConfig` (unset: the
+    config's default or the preset's value)."""
+    from lamarl.learn.config import field_help
+
+    return typer.Option(None, flag, help=field_help(name), show_default=False, **kw)
+
+
 def train(
-    method: str = typer.Option("lamarl", "--method", help="lamarl (prior + bundle reward) | no-prior | mdr"),
-    functions: Optional[str] = typer.Option(None, "--functions", help="function bundle (default: paper; mdr for --method mdr)"),
-    preset: str = typer.Option("tuned", "--preset", help="tuned (the authors' code made collision-free, docs/study_collisions.md; default, it trained the shipped policies) | official (the authors' code) | paper (the values the paper states)"),
-    episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="training episodes (default 3000)"),
-    envs: int = typer.Option(8, "--envs", min=1, help="parallel environments"),
-    seed: int = SeedOpt,
+    method: Optional[str] = _opt("method", "--method"),
+    functions: Optional[str] = _opt("functions", "--functions"),
+    preset: Optional[str] = _opt("preset", "--preset"),
+    episodes: Optional[int] = _opt("episodes", "--episodes", min=1),
+    envs: Optional[int] = _opt("envs", "--envs", min=1),
+    seed: Optional[int] = _opt("seed", "--seed"),
     out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__<method>__<bundle>__<seed>__<time>)"),
     resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
-    eval_every: int = typer.Option(100, "--eval-every", min=1, help="evaluate every N episodes"),
-    checkpoint_every: int = typer.Option(50, "--checkpoint-every", min=1, help="checkpoint every N episodes"),
+    eval_every: Optional[int] = _opt("eval_every", "--eval-every", min=1),
+    checkpoint_every: Optional[int] = _opt("checkpoint_every", "--checkpoint-every", min=1),
     log_every: int = typer.Option(50, "--log-every", min=1, help="a plain progress line every N episodes when stderr is not a terminal"),
-    episode_length: int = typer.Option(200, "--episode-length", min=1),
-    batch_size: int = typer.Option(512, "--batch-size", min=1),
-    updates_per_episode: int = typer.Option(20, "--updates-per-episode", min=0),
-    alpha: Optional[float] = typer.Option(None, "--alpha", min=0.0, help="prior weight in the actor loss (default: preset)"),
-    obs_layout: Optional[str] = typer.Option(None, "--obs-layout", help="paper (190 numbers) | official (192; default: preset)"),
+    episode_length: Optional[int] = _opt("episode_length", "--episode-length", min=1),
+    batch_size: Optional[int] = _opt("batch_size", "--batch-size", min=1),
+    updates_per_episode: Optional[int] = _opt("updates_per_episode", "--updates-per-episode", min=0),
+    alpha: Optional[float] = _opt("alpha", "--alpha", min=0.0),
+    obs_layout: Optional[str] = _opt("obs_layout", "--obs-layout"),
     shapes: Optional[str] = typer.Option(None, "--shapes", help="training shapes: comma list of letters, plus, image files (default A..Z)"),
     robots: int = typer.Option(30, "--robots", min=1, help="swarm size n_robot"),
     settings: list[str] = typer.Option([], "--set", help="any TrainConfig field, KEY=VALUE (JSON value); task.KEY=VALUE for the task, e.g. --set gamma=0.99 --set task.area=2.0"),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
-    precision: str = typer.Option("fp32", "--precision", help="fp32 | bf16 (autocast matmuls in updates: faster)"),
-    device: str = DeviceOpt,
+    precision: Optional[str] = _opt("precision", "--precision"),
+    device: Optional[str] = _opt("device", "--device"),
     json_out: bool = JsonOpt,
 ) -> None:
     """Train a shared-parameter MADDPG policy for shape assembly; --resume continues a run."""
-    from lamarl.learn.train import METHODS, PRESETS, Trainer, TrainConfig
+    from lamarl.learn.config import preset_values
+    from lamarl.learn.train import Trainer, TrainConfig
     from lamarl.shapes import LETTERS, parse_shape_list
     from lamarl.tasks.assembly import AssemblyConfig
 
-    set_threads(device, threads)
+    set_threads(device or "cpu", threads)
     if resume is not None:
         trainer = Trainer.resume(resume, episodes=episodes)
         stderr.print(f"resuming {resume} at episode {trainer.episode}/{trainer.cfg.episodes}")
         _run(trainer, json_out, log_every)
         return
-    if method not in METHODS:
-        raise ConfigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if obs_layout not in (None, "paper", "official"):
         raise ConfigError(f"--obs-layout must be 'paper' or 'official', got {obs_layout!r}")
-    top, task_fields = _parse_set(settings)
-    layout = obs_layout or top.get("obs_layout") or PRESETS[preset]["obs_layout"]
-    fields = dict(
-        method=method, functions=functions, preset=preset, episodes=episodes or 3000, envs=envs, seed=seed,
+    given = dict(
+        method=method, functions=functions, preset=preset, episodes=episodes, envs=envs, seed=seed,
         eval_every=eval_every, checkpoint_every=checkpoint_every, episode_length=episode_length,
         batch_size=batch_size, updates_per_episode=updates_per_episode, device=device, alpha=alpha,
-        precision=precision, obs_layout=layout,
+        precision=precision, obs_layout=obs_layout,
     )
-    fields.update(top)
+    top, task_fields = _parse_set(settings)
+    fields = {**{k: v for k, v in given.items() if v is not None}, **top}
     try:
+        layout = fields.get("obs_layout") or preset_values(fields.get("preset", "tuned"))["obs_layout"]
         task = AssemblyConfig(
             obs_layout=layout, shapes=parse_shape_list(shapes) if shapes else LETTERS, n_robots=robots,
-            max_steps=fields["episode_length"], **task_fields,
+            max_steps=fields.get("episode_length", TrainConfig.model_fields["episode_length"].default), **task_fields,
         )
         cfg = TrainConfig(**fields, task=task)
     except ValueError as exc:
         if isinstance(exc, ConfigError):
             raise
-        raise ConfigError(pydantic_message(exc)) from None
-    default = out is None
-    directory = out or Path("runs") / f"assembly__{method}__{Path(cfg.functions).name}__{seed}__{datetime.now():%Y%m%d-%H%M%S}"
-    trainer = Trainer(cfg, directory, unique=default)
-    stderr.print(f"training {method} ({preset} preset, bundle {cfg.functions}) -> {trainer.run_dir}")
+        raise ConfigError(f"invalid option {validation_message(exc)}") from None
+    directory = out or default_run_dir("assembly", cfg.method, Path(cfg.functions).name, cfg.seed)
+    trainer = Trainer(cfg, directory, unique=out is None)
+    stderr.print(f"training {cfg.method} ({cfg.preset} preset, bundle {cfg.functions}) -> {trainer.run_dir}")
     _run(trainer, json_out, log_every)
 
 

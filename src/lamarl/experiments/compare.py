@@ -39,26 +39,6 @@ PAPER_TABLE_I = {
 }
 
 
-def method_controller(method: str, bundle_name: str = "paper", bundle=None) -> tuple[Callable, object | None]:
-    """(make_controller(task), task config or None for the default) for a method name.
-
-    The task config of a trained policy is the one it was trained with (its observation layout included)."""
-    from lamarl.controllers import CONTROLLERS, make_controller
-    from lamarl.learn.policy_file import ActorController, load_policy_file, resolve_policy
-    from lamarl.tasks.assembly import AssemblyConfig
-
-    if method in CONTROLLERS:
-        if method == "prior" and bundle is None:
-            from lamarl.functions.bundle import load_bundle
-
-            bundle = load_bundle(bundle_name)
-        controller = make_controller(method, bundle)
-        return (lambda task: controller), None
-    actor, header = load_policy_file(resolve_policy(method))
-    controller = ActorController(actor)
-    return (lambda task: controller), AssemblyConfig.model_validate(header["task"])
-
-
 def compare(
     methods: list[str],
     shapes: list[str],
@@ -71,11 +51,12 @@ def compare(
     progress: Callable[[str, str], None] | None = None,
 ) -> dict[str, list[ShapeResult]]:
     """Evaluate every method on every shape in one protocol; each list ends with the ``Avg`` row."""
+    from lamarl.methods import resolve
     from lamarl.tasks.assembly import AssemblyConfig
 
     table: dict[str, list[ShapeResult]] = {}
     for method in methods:
-        make, config = method_controller(method)
+        make, config = resolve(method)
         config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
         if protocol == "sequential":
             results, _, _ = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, n_envs=n_envs,

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Literal, Protocol, Sequence
 
 from lamarl.errors import LamarlError
+from lamarl.runs import append_jsonl
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 
@@ -383,42 +384,52 @@ class ScriptedClient:
 
 # ---------------------------------------------------------------------------------------------- recorder
 @dataclass
+class Usage:
+    """Requests and tokens, as the run reports them (``generate --json``, the ablation table)."""
+
+    requests: int = 0
+    cached_requests: int = 0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+
+    def add(self, reply: ChatReply, *, count_cached_tokens: bool = True) -> None:
+        """Count one reply; a cached reply's tokens count only with ``count_cached_tokens`` (a budget
+        counts what the server spent, a transcript what the conversation holds)."""
+        self.cached_requests += int(reply.cached)
+        if count_cached_tokens or not reply.cached:
+            self.prompt_tokens += reply.prompt_tokens
+            self.completion_tokens += reply.completion_tokens
+
+    def as_dict(self) -> dict:
+        return {"requests": self.requests, "cached_requests": self.cached_requests,
+                "prompt_tokens": self.prompt_tokens, "completion_tokens": self.completion_tokens}
+
+
+@dataclass
 class Budget:
     """Caps on live (not cached) requests and on their tokens; ``None`` means no cap. Thread-safe."""
 
     max_requests: int | None = None
     max_tokens: int | None = None
-    requests: int = 0
-    prompt_tokens: int = 0
-    completion_tokens: int = 0
-    cached_requests: int = 0
+    spent: Usage = field(default_factory=Usage)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def acquire(self) -> None:
         with self._lock:
-            if self.max_requests is not None and self.requests >= self.max_requests:
+            if self.max_requests is not None and self.spent.requests >= self.max_requests:
                 raise BudgetExceeded(f"request budget spent ({self.max_requests} requests)")
-            tokens = self.prompt_tokens + self.completion_tokens
+            tokens = self.spent.prompt_tokens + self.spent.completion_tokens
             if self.max_tokens is not None and tokens >= self.max_tokens:
                 raise BudgetExceeded(f"token budget spent ({tokens} of {self.max_tokens} tokens)")
-            self.requests += 1
+            self.spent.requests += 1
 
     def charge(self, reply: ChatReply) -> None:
         with self._lock:
-            if reply.cached:
-                self.cached_requests += 1
-            else:
-                self.prompt_tokens += reply.prompt_tokens
-                self.completion_tokens += reply.completion_tokens
+            self.spent.add(reply, count_cached_tokens=False)
 
     def usage(self) -> dict:
         with self._lock:
-            return {
-                "requests": self.requests,
-                "cached_requests": self.cached_requests,
-                "prompt_tokens": self.prompt_tokens,
-                "completion_tokens": self.completion_tokens,
-            }
+            return self.spent.as_dict()
 
 
 CacheMode = Literal["cache", "refresh", "replay"]
@@ -488,12 +499,10 @@ class RecordingClient:
         self.budget = budget or Budget()
         self.log_path = Path(log_path)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self._lock = threading.Lock()
         self.base_url = getattr(inner, "base_url", None)
 
     def _log(self, event: str, request: ChatRequest, key: str, **extra) -> None:
         record = {
-            "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "event": event,
             "tag": request.tag,
             "key": key,
@@ -506,9 +515,7 @@ class RecordingClient:
             "messages": [dict(m) for m in request.messages],
             **extra,
         }
-        line = json.dumps(record, ensure_ascii=False)
-        with self._lock, open(self.log_path, "a", encoding="utf-8") as f:
-            f.write(line + "\n")
+        append_jsonl(self.log_path, record)
 
     def complete(self, request: ChatRequest) -> ChatReply:
         key = request.key()

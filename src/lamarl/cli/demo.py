@@ -1,0 +1,62 @@
+"""``lamarl demo``: the newcomer's main job, Mean-shift and the shipped policy spelling L-A-M-A-R-L."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+
+from lamarl.cli.common import JsonOpt, SeedOpt, emit_json, markdown_table, results_table, set_threads, stderr, task_config
+from lamarl.runs import default_run_dir
+
+
+def demo(
+    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__demo__<seed>__<time>)"),
+    seed: int = SeedOpt,
+    steps: int = typer.Option(200, "--steps", min=1, help="steps per shape"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift and the shipped LAMARL
+    policy assemble the letters L-A-M-A-R-L in turn; writes trajectory PNGs, GIFs and a metrics table
+    into a run directory."""
+    from lamarl.evaluate import evaluate_sequence
+    from lamarl.learn.policy_file import SHIPPED_POLICY
+    from lamarl.methods import resolve
+    from lamarl.provenance import machine
+    from lamarl.viz import write_media
+
+    set_threads("cpu")
+    shapes = list("LAMARL")  # the swarm spells the project name
+    directory = out or default_run_dir("assembly", "demo", seed)
+    directory.mkdir(parents=True, exist_ok=True)
+    methods = {"meanshift": (resolve("meanshift")[0], task_config(30, 0.1, 0.4, "area"))}
+    if SHIPPED_POLICY.is_file():
+        methods["lamarl"] = resolve("shipped")
+    else:
+        stderr.print("[demo] no shipped policy in this installation; showing Mean-shift only")
+    command = f"lamarl demo --seed {seed} --steps {steps}"
+    doc = {"command": command, "run_dir": str(directory), "shapes": shapes, "methods": {}, "media": []}
+    report = [f"Produced by `{command}` on {machine()} (30 robots, {steps} steps per shape, shapes in sequence).\n"]
+    console = Console(stderr=json_out)
+    for name, (make, config) in methods.items():
+        stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")
+        results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
+        doc["media"] += write_media([(run, task.regions)], steps, config.r_avoid,
+                                    png=directory / f"{name}_trajectories.png", gif=directory / f"{name}.gif",
+                                    mp4=None, title=name)
+        doc["methods"][name] = [r.to_dict() for r in results]
+        report.append(f"## {name}\n\n{markdown_table(results)}")
+        console.print(results_table(name, results))
+    (directory / "metrics.md").write_text("\n".join(report))
+    (directory / "metrics.json").write_text(json.dumps(doc, indent=2))
+    if json_out:
+        emit_json(doc)
+        return
+    console.print(f"run directory: {directory}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo")(demo)

@@ -1,0 +1,154 @@
+"""The one source of a training run's settings: every field, its unit, its default and its presets.
+
+A field's default is the ``tuned`` preset's value (the default preset: the authors' code made
+collision-free, docs/study_collisions.md). Where the paper or the authors' code use another value, the
+field carries it as ``paper=`` / ``authors=``; the ``paper`` and ``official`` presets apply those values
+to every field the user did not set. The command line reads its defaults and help from here.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from lamarl.errors import ConfigError
+from lamarl.methods import TRAINABLE, trainable_method
+from lamarl.shapes import LETTERS
+from lamarl.tasks.assembly import AssemblyConfig
+
+Preset = Literal["paper", "official", "tuned"]
+PRESETS: tuple[str, ...] = ("tuned", "official", "paper")
+#: The field metadata key each preset reads (``tuned`` is the defaults).
+_PRESET_KEY = {"paper": "paper", "official": "authors"}
+
+
+def setting(default: Any, description: str, *, paper: Any = ..., authors: Any = ..., **constraints) -> Any:
+    """A config field whose ``paper`` / ``authors`` values (when given) define those presets."""
+    extra = {k: v for k, v in (("paper", paper), ("authors", authors)) if v is not ...}
+    return Field(default, description=description, json_schema_extra=extra or None, **constraints)
+
+
+class TrainConfig(BaseModel):
+    """One training run (``lamarl train``); a field the user sets wins over the preset's value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    method: str = Field("lamarl", description="what is trained: " + ", ".join(TRAINABLE))
+    functions: str | None = Field(
+        None, description="function bundle (name or directory) giving the reward and the prior; unset: the method's"
+    )
+    preset: Preset = Field("tuned", description="tuned (default) | official (the authors' code) | paper (its text)")
+    episodes: int = setting(3000, "training episodes (one swarm for episode_length steps)", paper=3000, authors=3000,
+                            ge=1)
+    episode_length: int = setting(200, "steps per episode (dt = 0.1 s: 20 s)", paper=200, authors=200, ge=1)
+    envs: int = Field(8, ge=1, description="environments simulated in parallel (the authors': 1)")
+    batch_size: int = setting(512, "rows per gradient step", paper=512, authors=512, ge=1)
+    hidden: int = setting(180, "units per hidden layer of actor and critic", paper=180, authors=180, ge=1)
+    layers: int = setting(3, "hidden layers of actor and critic", paper=3, authors=3, ge=1)
+    lr_actor: float = setting(1e-4, "actor learning rate (Adam)", paper=1e-4, authors=1e-4, gt=0)
+    lr_critic: float = setting(1e-3, "critic learning rate (Adam)", paper=1e-3, authors=1e-3, gt=0)
+    gamma: float = setting(0.95, "discount factor; the paper states 0.99, the authors' code uses 0.95",
+                           paper=0.99, authors=0.95, ge=0, le=1)
+    tau: float = setting(0.01, "soft target update rate (not stated in the paper)", authors=0.01, gt=0, le=1)
+    alpha: float = setting(
+        0.15, "prior weight on ||a - a_prior||^2 in the actor loss; not stated in the paper, whose preset takes the "
+        "authors' effective 0.015 (0.03 x a per-component MSE); tuned: 0.15", paper=0.015, authors=0.015, ge=0,
+    )
+    alpha_warmup: float = setting(0.15, "prior weight of the first alpha_warmup_updates updates",
+                                  paper=0.015, authors=0.15, ge=0)
+    alpha_warmup_updates: int = setting(20, "updates that use alpha_warmup (the authors': the 20 after episode 0)",
+                                        paper=0, authors=20, ge=0)
+    prior_mask: bool = setting(True, "skip rows whose prior action is ~0 (|component| < 0.01) in the prior term",
+                               paper=False, authors=True)
+    epsilon: float = setting(0.1, "P(the whole swarm acts uniformly at random) per step; the paper's 'exploration "
+                             "rate 0.6'", paper=0.6, authors=0.1, ge=0, le=1)
+    noise_start: float = setting(0.9, "Gaussian exploration std at episode 0 (action units, actions in [-1, 1]); "
+                                 "the paper's 'noise scale 0.1'", paper=0.1, authors=0.9, ge=0)
+    noise_end: float = setting(0.5, "floor of the exploration std", paper=0.1, authors=0.5, ge=0)
+    noise_decay: float = setting(0.9 / 3000, "std decrease per episode (0.9/3000: the floor at episode ~1334)",
+                                 paper=0.0, authors=0.9 / 3000, ge=0)
+    updates_per_episode: int = setting(20, "gradient steps per episode (x envs per rollout)", authors=20, ge=0)
+    buffer_rows: int = setting(600_000, "replay buffer capacity in robot-steps (100 episodes of 30 robots)",
+                               authors=600_000, ge=1)
+    obs_layout: Literal["paper", "official"] = setting(
+        "official", "observation: paper (190 numbers, its Section III) | official (192, the authors' code)",
+        paper="paper", authors="official",
+    )
+    function_margin: float | None = setting(
+        1.3, "the generated prior and reward get r_avoid x this (a safety margin: 0.13 m at the default 0.1 m); "
+        "unset: the task's r_avoid. An explicit task.function_r_avoid wins", paper=None, authors=None, gt=0,
+    )
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
+    seed: int = Field(0, description="seed of every generator (the authors' code: 226)")
+    device: str = Field("cpu", description="cpu or cuda")
+    eval_every: int = Field(100, ge=1, description="evaluate every this many episodes")
+    eval_shapes: tuple[str, ...] = Field(("R", "L", "T"), description="shapes of the periodic evaluation")
+    eval_steps: int = Field(200, ge=1, description="steps of each periodic evaluation")
+    checkpoint_every: int = Field(50, ge=1, description="checkpoint every this many episodes")
+    task: AssemblyConfig | None = Field(None, description="the task; unset: the 26 letters, episode_length steps")
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, name: str) -> str:
+        trainable_method(name)
+        return name
+
+    @model_validator(mode="after")
+    def _fill(self) -> "TrainConfig":
+        if self.preset in _PRESET_KEY:
+            for name, value in preset_values(self.preset).items():
+                if name not in self.model_fields_set:
+                    setattr(self, name, value)
+        method = trainable_method(self.method)
+        if self.functions is None:
+            self.functions = method.default_functions
+        if not method.uses_prior:
+            self.alpha = self.alpha_warmup = 0.0
+        elif self.alpha == 0:
+            raise ConfigError(f"method {self.method!r} needs alpha > 0 (use --method no-prior for alpha = 0)")
+        if self.task is None:
+            self.task = AssemblyConfig(obs_layout=self.obs_layout, shapes=LETTERS, max_steps=self.episode_length)
+        update = {"obs_layout": self.obs_layout, "max_steps": self.episode_length}
+        if self.function_margin is not None and self.task.function_r_avoid is None:  # scales with any r_avoid
+            update["function_r_avoid"] = round(self.function_margin * self.task.r_avoid, 12)
+        self.task = self.task.model_copy(update=update)
+        if self.buffer_rows < self.batch_size:
+            raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")
+        return self
+
+
+def preset_values(preset: str) -> dict[str, Any]:
+    """The fields a preset sets: the defaults for ``tuned``, else each field's ``paper`` / ``authors`` value."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    values = {}
+    for name, field in TrainConfig.model_fields.items():
+        extra = field.json_schema_extra or {}
+        if preset == "tuned" and extra:
+            values[name] = field.default
+        elif preset in _PRESET_KEY and _PRESET_KEY[preset] in extra:
+            values[name] = extra[_PRESET_KEY[preset]]
+    return values
+
+
+def field_help(name: str) -> str:
+    """A field's description and default, for the command line's ``--help``."""
+    field = TrainConfig.model_fields[name]
+    extra = field.json_schema_extra or {}
+    values = [f"{k}: {extra[v]}" for k, v in _PRESET_KEY.items() if v in extra and extra[v] != field.default]
+    if field.default is None:
+        return field.description
+    return f"{field.description} (default: {field.default}" + "".join(f"; {v}" for v in values) + ")"
+
+
+def noise_at(cfg: TrainConfig, episode: int) -> float:
+    """The authors' schedule: ``max(noise_end, noise_start - noise_decay * episode)``."""
+    return max(cfg.noise_end, cfg.noise_start - cfg.noise_decay * episode)
+
+
+def alpha_at(cfg: TrainConfig, update: int) -> float:
+    """Prior weight of gradient step ``update`` (0-based): the warm-up weight first, then ``alpha``."""
+    if cfg.alpha == 0:
+        return 0.0
+    return cfg.alpha_warmup if update < cfg.alpha_warmup_updates else cfg.alpha
