@@ -14,7 +14,7 @@ from lamarl.functions.api import BatchedAPI, RobotAPI, api_names, render_api_sec
 from lamarl.functions.bundle import (
     BundleError, check_bundle, copy_bundle, load_bundle, read_meta, resolve_bundle, sample_snapshots, write_bundle,
 )
-from lamarl.functions.sandbox import compile_functions
+from lamarl.functions.safety import compile_functions
 from lamarl.tasks.assembly import AssemblyTask
 
 runner = CliRunner()
@@ -144,7 +144,7 @@ def test_bundle_files_round_trip_and_errors(tmp_path):
     with pytest.raises(BundleError, match="not valid JSON"):
         read_meta(out)
     (out / "bundle.json").write_text(json.dumps({"mode": "sideways"}))
-    with pytest.raises(BundleError, match="invalid field 'mode'"):
+    with pytest.raises(BundleError, match="invalid field mode: "):
         read_meta(out)
     (out / "bundle.json").write_text(json.dumps({"mode": "batched"}))
     (out / "reward.py").unlink()

@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 
 from lamarl.functions.api import render_api_section
 from lamarl.functions.bundle import check_bundle, read_meta, sample_snapshots
-from lamarl.functions.sandbox import Limits
+from lamarl.functions.safety import Limits
 from lamarl.llm import prompts
 from lamarl.llm.client import LLMTimeout, OpenAICompatibleClient, RecordingClient, ReplayMiss, RetryPolicy
 from lamarl.llm.parse import (
@@ -45,6 +45,8 @@ from lamarl.llm.pipeline import (
     parse_official_review,
 )
 from lamarl.llm.tasks import ASSEMBLY, get_task
+from pydantic import ValidationError
+
 from lamarl.errors import ConfigError
 
 ENTRIES = ("robot_policy", "compute_reward")
@@ -102,12 +104,14 @@ def test_prompt_parts_and_ablations():
 
 
 def test_options_are_validated():
-    with pytest.raises(ConfigError, match="protocol"):
+    with pytest.raises(ValidationError, match="protocol"):
         GenerationOptions(protocol="magic")
     with pytest.raises(ConfigError, match="official protocol"):
         GenerationOptions(protocol="official", review="human")
-    with pytest.raises(ConfigError, match="max_repairs"):
+    with pytest.raises(ValidationError, match="max_repairs"):
         GenerationOptions(max_repairs=-1)
+    with pytest.raises(ValidationError, match="extra"):
+        GenerationOptions(max_repair=1)  # a misspelt option is refused, not ignored
 
 
 # ---------------------------------------------------------------------------------------------- parsing

@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from lamarl.errors import ConfigError, validation_message
+from lamarl.tables import result_rows
 from lamarl.tasks.assembly import AssemblyConfig
 
 stderr = Console(stderr=True)
@@ -58,22 +59,10 @@ def emit_json(doc: dict) -> None:
 
 def results_table(title: str, results: list, show_reward: bool = False) -> Table:
     """M1 / M2 as mean (std) and collisions per step, like the paper's Table I."""
-    from lamarl.evaluate import COLUMNS
-
+    header, rows = result_rows(results, show_reward)
     table = Table(title=title)
-    for col in ("shape", *COLUMNS, *(("mean reward",) if show_reward else ())):
+    for col in header:
         table.add_column(col, justify="right")
-    for r in results:
-        table.add_row(r.shape, *(cell(r) for cell in COLUMNS.values()), *((f"{r.mean_reward:.3f}",) if show_reward else ()))
+    for row in rows:
+        table.add_row(*row)
     return table
-
-
-def markdown_table(results: list, show_reward: bool = False) -> str:
-    from lamarl.evaluate import COLUMNS
-
-    head = ["shape", *COLUMNS, *(("mean reward",) if show_reward else ())]
-    rows = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in results:
-        cells = [r.shape, *(cell(r) for cell in COLUMNS.values()), *((f"{r.mean_reward:.3f}",) if show_reward else ())]
-        rows.append("| " + " | ".join(cells) + " |")
-    return "\n".join(rows) + "\n"

@@ -9,8 +9,9 @@ from typing import Optional
 import typer
 from rich.console import Console
 
-from lamarl.cli.common import JsonOpt, SeedOpt, emit_json, markdown_table, results_table, set_threads, stderr, task_config
+from lamarl.cli.common import JsonOpt, SeedOpt, emit_json, results_table, set_threads, stderr, task_config
 from lamarl.runs import default_run_dir
+from lamarl.tables import markdown, result_rows
 
 
 def demo(
@@ -48,7 +49,7 @@ def demo(
                                     png=directory / f"{name}_trajectories.png", gif=directory / f"{name}.gif",
                                     mp4=None, title=name)
         doc["methods"][name] = [r.to_dict() for r in results]
-        report.append(f"## {name}\n\n{markdown_table(results)}")
+        report.append(f"## {name}\n\n{markdown(*result_rows(results))}")
         console.print(results_table(name, results))
     (directory / "metrics.md").write_text("\n".join(report))
     (directory / "metrics.json").write_text(json.dumps(doc, indent=2))

@@ -72,7 +72,12 @@ def generate(
         max_requests=max_requests,
         max_tokens=max_total_tokens,
     )
-    result = FunctionGenerator(client, definition, options).run(out)
+    human = None
+    if review == "human":
+        from lamarl.cli.review import TerminalReviewer
+
+        human = TerminalReviewer()
+    result = FunctionGenerator(client, definition, options, human=human).run(out)
     doc = {**result.to_dict(), "budget": client.budget.usage(), "log": str(client.log_path)}
     if json_out:
         emit_json(doc)

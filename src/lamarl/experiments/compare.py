@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from lamarl.evaluate import COLUMNS, ShapeResult, average_row, evaluate_sequence, evaluate_shapes
+from lamarl.tables import markdown
 
 #: The paper's Table I: M1 and M2, mean (std) over 300 steps, 30 robots. "Avg" is over all 26 letters.
 #: Its M2 is on a normalised scale (see lamarl.metrics); compare M2 trends, not values.
@@ -81,20 +82,14 @@ def to_markdown(table: dict[str, list[ShapeResult]], command: str) -> str:
 
     lines = [f"Produced by `{command}` on {machine()}.", "", "Ours: M1 and M2 mean (std) over the steps; colliding pairs per step (mean over the steps, and over the last 100).", ""]
     for title, cell in COLUMNS.items():
-        lines += [f"### {title}", "", "| shape | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
-        for i, shape in enumerate(shapes):
-            lines.append(f"| {shape} | " + " | ".join(cell(table[m][i]) for m in methods) + " |")
-        lines.append("")
+        rows = [[shape, *(cell(table[m][i]) for m in methods)] for i, shape in enumerate(shapes)]
+        lines += [f"### {title}", "", markdown(["shape", *methods], rows)]
     paper_methods = list(PAPER_TABLE_I)
+    rows = [[shape, *(f"{m1} ({s1}) / {m2} ({s2})" for m in paper_methods for (m1, s1), (m2, s2) in [PAPER_TABLE_I[m][shape]])]
+            for shape in PAPER_TABLE_I["LAMARL"]]
     lines += ["### The paper's Table I (M1 / M2, mean (std); its Avg is over the 26 letters)", "",
-              "| shape | " + " | ".join(paper_methods) + " |", "|---" * (len(paper_methods) + 1) + "|"]
-    for shape in PAPER_TABLE_I["LAMARL"]:
-        cells = []
-        for m in paper_methods:
-            (m1, s1), (m2, s2) = PAPER_TABLE_I[m][shape]
-            cells.append(f"{m1} ({s1}) / {m2} ({s2})")
-        lines.append(f"| {shape} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+              markdown(["shape", *paper_methods], rows)]
+    return "\n".join(lines)
 
 
 def write_report(table: dict[str, list[ShapeResult]], directory: Path, command: str) -> tuple[Path, Path]:

@@ -23,13 +23,17 @@ import shutil
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from lamarl.errors import ConfigError
 from lamarl.llm.client import LLMClient, LLMServerError, LLMTimeout
 from lamarl.llm.parse import AST_LOCK
 from lamarl.llm.pipeline import Checker, GenerationOptions, GenerationResult, SandboxChecker, generate
 from lamarl.llm.tasks import TaskDefinition, get_task
+from lamarl.runs import append_jsonl
+from lamarl.tables import markdown
 
 #: condition -> (no_cot, no_api), in the column order of Table II
 CONDITIONS: dict[str, tuple[bool, bool]] = {
@@ -50,28 +54,29 @@ PAPER_SUCCESS = {"full": 0.685, "no_api": 0.025, "no_cot": 0.40, "no_api_no_cot"
 TRANSIENT_ERRORS = (LLMTimeout, LLMServerError)
 
 
-@dataclass(frozen=True)
-class AblationConfig:
+class AblationConfig(BaseModel):
+    """One prompt ablation (Table II): trials per condition, the protocol, the model and its prices."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
     model: str
-    trials: int = 200
-    concurrency: int = 8
-    protocol: str = "official"
-    max_repairs: int = 2
+    trials: int = Field(200, ge=1, description="trials per condition (the paper: 200)")
+    concurrency: int = Field(8, ge=1, le=64, description="generations in flight at once")
+    protocol: Literal["stages", "official"] = "official"
+    max_repairs: int = Field(2, ge=0, le=10)
     conditions: tuple[str, ...] = tuple(CONDITIONS)
     temperature: float | None = None
     task: str = "assembly"
-    price_prompt_per_mtok: float | None = None  # USD per million prompt tokens (cost column)
+    price_prompt_per_mtok: float | None = Field(None, description="USD per million prompt tokens (cost column)")
     price_completion_per_mtok: float | None = None
 
-    def __post_init__(self) -> None:
-        if self.trials < 1:
-            raise ConfigError(f"trials must be >= 1, got {self.trials}")
-        if not 1 <= self.concurrency <= 64:
-            raise ConfigError(f"concurrency must be in 1..64, got {self.concurrency}")
-        unknown = [c for c in self.conditions if c not in CONDITIONS]
-        if unknown or not self.conditions:
+    @field_validator("conditions")
+    @classmethod
+    def _known_conditions(cls, conditions: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [c for c in conditions if c not in CONDITIONS]
+        if unknown or not conditions:
             raise ConfigError(f"unknown conditions {unknown}; choose from {', '.join(CONDITIONS)}")
-        GenerationOptions(protocol=self.protocol, max_repairs=self.max_repairs)  # validates both
+        return conditions
 
     def identity(self) -> dict:
         """What must not change when a run is resumed."""
@@ -130,19 +135,20 @@ class AblationReport:
             f"Prompt ablation: {self.config['model']}, protocol {self.config['protocol']}, "
             "success judged automatically (lamarl.functions.judge); 95 % Wilson intervals.",
             "",
-            "| case | trials | success | 95 % CI | bundles | review passed | tokens (prompt / completion) | cost (USD) | paper |",
-            "|---|---|---|---|---|---|---|---|---|",
         ]
+        header = ["case", "trials", "success", "95 % CI", "bundles", "review passed", "tokens (prompt / completion)",
+                  "cost (USD)", "paper"]
+        rows = []
         for r in self.rows:
             cost = "n/a" if r.cost_usd is None else f"{r.cost_usd:.2f}"
             paper = "" if r.paper_success_rate is None else f"{100 * r.paper_success_rate:.1f} %"
             if r.success_rate is None:  # a failed trial is no result, not 0 %
-                lines.append(f"| {r.label} | 0 | no trial completed | - | - | - | - | - | {paper} |")
+                rows.append([r.label, "0", "no trial completed", "-", "-", "-", "-", "-", paper])
                 continue
-            lines.append(
-                f"| {r.label} | {r.trials} | {100 * r.success_rate:.1f} % | {100 * r.ci_low:.1f}-{100 * r.ci_high:.1f} % | "
-                f"{r.generated} | {r.review_passed} | {r.prompt_tokens:,} / {r.completion_tokens:,} | {cost} | {paper} |"
-            )
+            rows.append([r.label, str(r.trials), f"{100 * r.success_rate:.1f} %",
+                         f"{100 * r.ci_low:.1f}-{100 * r.ci_high:.1f} %", str(r.generated), str(r.review_passed),
+                         f"{r.prompt_tokens:,} / {r.completion_tokens:,}", cost, paper])
+        lines.append(markdown(header, rows).rstrip("\n"))
         if self.incomplete:
             lines += ["", f"{self.incomplete} trial(s) lost to transient server errors; rerun the command to fill them in."]
         return "\n".join(lines) + "\n"
@@ -231,7 +237,7 @@ def run_prompt_ablation(
             raise ConfigError(
                 f"{out} holds a run with {previous.get('identity')}; this run has {config.identity()}: use another --out"
             )
-    config_path.write_text(json.dumps({"identity": config.identity(), "config": asdict(config)}, indent=2) + "\n")
+    config_path.write_text(json.dumps({"identity": config.identity(), "config": config.model_dump()}, indent=2) + "\n")
     results_path = out / "results.jsonl"
     records = _read_results(results_path)
     todo = [(c, t) for c in config.conditions for t in range(config.trials) if (c, t) not in records]
@@ -257,7 +263,7 @@ def run_prompt_ablation(
         return generate(client, definition, trial_dir, options, checker=checker)
 
     incomplete = 0
-    with ThreadPoolExecutor(max_workers=config.concurrency) as pool, open(results_path, "a", encoding="utf-8") as log:
+    with ThreadPoolExecutor(max_workers=config.concurrency) as pool:
         pending: dict[Future, tuple[str, int]] = {}
         queue = list(todo)
         try:
@@ -277,8 +283,7 @@ def run_prompt_ablation(
                         verdict = judge.judge_bundle(result.bundle_dir) if result.ok else None
                     record = _trial_record(condition, trial, result, verdict)
                     records[(condition, trial)] = record
-                    log.write(json.dumps(record) + "\n")
-                    log.flush()
+                    append_jsonl(results_path, record)
                     if progress:
                         progress(record)
         finally:
@@ -289,7 +294,7 @@ def run_prompt_ablation(
 
 
 def _write_report(out: Path, records: dict, config: AblationConfig, incomplete: int) -> AblationReport:
-    report = AblationReport(summarize(records, config), asdict(config), incomplete, str(out))
+    report = AblationReport(summarize(records, config), config.model_dump(), incomplete, str(out))
     report.files = {"markdown": str(out / "table.md"), "json": str(out / "table.json"), "results": str(out / "results.jsonl")}
     (out / "table.md").write_text(report.markdown(), encoding="utf-8")
     (out / "table.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8")

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from lamarl.errors import LamarlError
+from lamarl.errors import LamarlError, validation_message
 from lamarl.functions.api import MODES, Mode, Snapshot, snapshot_from_task
-from lamarl.functions.sandbox import CheckReport, CompiledFunctions, Limits, check_functions, compile_functions
+from lamarl.functions.safety import CheckReport, CompiledFunctions, Limits, check_functions, compile_functions
 
 BUNDLED_DIR = Path(__file__).parent / "bundles"
 
@@ -72,9 +72,7 @@ def read_meta(directory: Path) -> BundleMeta:
     except json.JSONDecodeError as exc:
         raise BundleError(f"{meta_path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        raise BundleError(f"{meta_path}: invalid field {where!r}: {first['msg']}") from None
+        raise BundleError(f"{meta_path}: invalid field {validation_message(exc)}") from None
 
 
 def read_sources(directory: Path) -> tuple[str | None, str]:

@@ -30,17 +30,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Literal, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from lamarl.errors import ConfigError, LamarlError
-from lamarl.functions.api import ENTRY_POINTS, MODES, Mode, api_names
+from lamarl.errors import ConfigError, LamarlError, validation_message
+from lamarl.functions.api import ENTRY_POINTS, Mode, api_names
 from lamarl.llm import prompts
-from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, Message, prompt_hash
+from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, Message, Usage, prompt_hash
 from lamarl.llm.parse import ReplyFormatError, as_bool, drop_stubs, extract_json, extract_python, split_functions
 from lamarl.llm.tasks import TaskDefinition
+from lamarl.runs import append_jsonl
 
-PROTOCOLS = ("stages", "official")
-REVIEWS = ("llm", "human")
 MAX_HUMAN_EDITS = 5
 
 
@@ -111,21 +110,13 @@ class ReviewVerdict(BaseModel):
         return out
 
 
-def _model_error(exc: ValidationError) -> str:
-    parts = []
-    for e in exc.errors()[:4]:
-        where = ".".join(str(x) for x in e["loc"]) or "(top level)"
-        parts.append(f"{where}: {e['msg']}")
-    return "; ".join(parts)
-
-
 def _parse_model(text: str, keys: tuple[str, ...], model: type[BaseModel], what: str):
     """The reply's JSON block (holding ``keys``) validated as ``model``; a mismatch is a format error."""
     data = extract_json(text, keys)
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ReplyFormatError(f"the {what} does not match the requested form ({_model_error(exc)})") from None
+        raise ReplyFormatError(f"the {what} does not match the requested form ({validation_message(exc, limit=4)})") from None
 
 
 def parse_analysis(text: str) -> ConstraintAnalysis:
@@ -145,7 +136,7 @@ def parse_official_plan(text: str) -> FunctionPlan:
     try:
         return FunctionPlan(basic_skills=data["basic_capabilities"], key_sub_goals=data["key_task_sub_goal"])
     except ValidationError as exc:
-        raise ReplyFormatError(f"the json block does not match the requested form ({_model_error(exc)})") from None
+        raise ReplyFormatError(f"the json block does not match the requested form ({validation_message(exc, limit=4)})") from None
 
 
 def parse_official_review(text: str) -> ReviewVerdict:
@@ -202,7 +193,7 @@ class Checker(Protocol):
 
 
 class SandboxChecker:
-    """The safe loader's checks (:mod:`lamarl.functions.sandbox`): static validation, then a sandboxed run
+    """The safe loader's checks (:mod:`lamarl.functions.safety`): static validation, then a sandboxed run
     on sampled states (``n_states`` from ``seed``, sampled once, so a replayed generation sees the same
     problems; or the given ``snapshots``)."""
 
@@ -221,18 +212,18 @@ class SandboxChecker:
 
     def check(self, policy_source: str, reward_source: str, mode: Mode) -> list[Problem]:
         """The safe loader's verdict (it takes AST_LOCK itself, only while parsing)."""
-        from lamarl.functions import sandbox
+        from lamarl.functions import safety
 
         problems: list[Problem] = []
         for source, filename, kind in ((policy_source, "policy.py", "policy"), (reward_source, "reward.py", "reward")):
             try:
-                sandbox.validate_source(source, filename, mode, kind)
-            except sandbox.FunctionError as exc:
+                safety.validate_source(source, filename, mode, kind)
+            except safety.FunctionError as exc:
                 problems.append(_problem("static", exc, filename))
         if problems:
             return problems
         kwargs = {} if self.limits is None else {"limits": self.limits}
-        report = sandbox.check_functions(policy_source, reward_source, mode, self.snapshots(), **kwargs)
+        report = safety.check_functions(policy_source, reward_source, mode, self.snapshots(), **kwargs)
         return [_problem("runtime", e, None) for e in report.errors]
 
 
@@ -261,66 +252,27 @@ class HumanReviewer(Protocol):
     ) -> HumanDecision: ...
 
 
-class TerminalReviewer:
-    """Shows the functions, the LLM's review and any problems; asks accept / reject / edit / repair."""
-
-    def __call__(self, policy_source, reward_source, verdict, problems) -> HumanDecision:
-        import typer
-        from rich.console import Console
-        from rich.syntax import Syntax
-
-        console = Console()
-        console.rule("policy.py")
-        console.print(Syntax(policy_source, "python", line_numbers=True))
-        console.rule("reward.py")
-        console.print(Syntax(reward_source, "python", line_numbers=True))
-        console.rule("review")
-        if verdict is not None:
-            console.print(f"policy ok: {verdict.policy_ok}   reward ok: {verdict.reward_ok}")
-            for f in verdict.findings():
-                console.print(f"  - {f}")
-        for p in problems:
-            console.print(f"[red]problem[/red] {p}")
-        action = typer.prompt("accept, reject, edit or repair?", default="accept").strip().lower()
-        if action == "edit":
-            policy = typer.edit(policy_source, extension=".py")
-            reward = typer.edit(reward_source, extension=".py")
-            return HumanDecision("edit", policy or policy_source, reward or reward_source)
-        if action == "repair":
-            return HumanDecision("repair", comment=typer.prompt("what should the model fix?", default=""))
-        if action in ("accept", "reject"):
-            return HumanDecision(action)  # type: ignore[arg-type]
-        return HumanDecision("reject", comment=f"unknown answer {action!r}")
-
-
 # ---------------------------------------------------------------------------------------------- options / result
-@dataclass(frozen=True)
-class GenerationOptions:
-    """How one generation runs. ``mode`` None: the task's API mode."""
+class GenerationOptions(BaseModel):
+    """How one generation runs."""
 
-    protocol: str = "stages"
-    no_cot: bool = False
-    no_api: bool = False
-    review: str = "llm"
-    max_repairs: int = 2
-    mode: str | None = None
-    sample: int = 0
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    protocol: Literal["stages", "official"] = Field("stages", description="four stages + repairs | the authors' two calls")
+    no_cot: bool = Field(False, description="ablation: drop the chain-of-thought questions")
+    no_api: bool = Field(False, description="ablation: drop the basic-API section")
+    review: Literal["llm", "human"] = "llm"
+    max_repairs: int = Field(2, ge=0, le=10, description="repair rounds K (official: re-asks per call)")
+    mode: Mode | None = Field(None, description="robot | batched; None: the task's API mode")
+    sample: int = Field(0, ge=0, description="sample index: another value asks for a fresh sample")
     temperature: float | None = None
     max_tokens: int | None = None
 
-    def __post_init__(self) -> None:
-        if self.protocol not in PROTOCOLS:
-            raise ConfigError(f"unknown protocol {self.protocol!r}; choose one of {', '.join(PROTOCOLS)}")
-        if self.review not in REVIEWS:
-            raise ConfigError(f"unknown review {self.review!r}; choose one of {', '.join(REVIEWS)}")
+    @model_validator(mode="after")
+    def _human_review_needs_stages(self) -> "GenerationOptions":
         if self.protocol == "official" and self.review == "human":
             raise ConfigError("the official protocol reviews with the LLM only; use --protocol stages for --review human")
-        if not 0 <= self.max_repairs <= 10:
-            raise ConfigError(f"max_repairs must be in 0..10, got {self.max_repairs}")
-        if self.mode is not None and self.mode not in MODES:
-            raise ConfigError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
-        if self.sample < 0:
-            raise ConfigError(f"sample must be >= 0, got {self.sample}")
+        return self
 
 
 @dataclass
@@ -368,9 +320,11 @@ class FunctionGenerator:
         self.options = options
         self.mode: Mode = options.mode or task.api_mode  # type: ignore[assignment]
         self.checker = checker or SandboxChecker()
-        self.human = human if human is not None else (TerminalReviewer() if options.review == "human" else None)
+        if options.review == "human" and human is None:
+            raise ConfigError("review 'human' needs a reviewer (the command line passes its terminal reviewer)")
+        self.human = human if options.review == "human" else None
         self.entry_points = tuple(ENTRY_POINTS[self.mode])
-        self._usage = {"requests": 0, "cached_requests": 0, "prompt_tokens": 0, "completion_tokens": 0}
+        self._usage = Usage()
         self._parts: dict[str, str] = {}
         self._transcript: Path | None = None
         self._prompt_hash: str | None = None
@@ -379,9 +333,7 @@ class FunctionGenerator:
     def _event(self, event: str, **data) -> None:
         if self._transcript is None:
             return
-        record = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "event": event, **data}
-        with open(self._transcript, "a", encoding="utf-8") as f:
-            f.write(json.dumps(record, ensure_ascii=False, default=str) + "\n")
+        append_jsonl(self._transcript, {"event": event, **data})
 
     def _ask(self, messages: list[Message], tag: str, attempt: int = 0) -> ChatReply:
         o = self.options
@@ -395,10 +347,8 @@ class FunctionGenerator:
             tag=tag,
         )
         reply = self.client.complete(request)
-        self._usage["requests"] += 1
-        self._usage["cached_requests"] += int(reply.cached)
-        self._usage["prompt_tokens"] += reply.prompt_tokens
-        self._usage["completion_tokens"] += reply.completion_tokens
+        self._usage.requests += 1
+        self._usage.add(reply)
         self._event("reply", tag=tag, key=request.key(), cached=reply.cached, text=reply.text)
         return reply
 
@@ -433,9 +383,9 @@ class FunctionGenerator:
         (out / "llm").mkdir(parents=True, exist_ok=True)
         self._transcript = out / "llm" / "rounds.jsonl"
         o = self.options
-        result = GenerationResult(ok=False, task=self.task.name, mode=self.mode, options=asdict(o))
+        result = GenerationResult(ok=False, task=self.task.name, mode=self.mode, options=o.model_dump())
         result.transcript = str(self._transcript)
-        self._event("start", task=self.task.name, task_version=self.task.version, mode=self.mode, options=asdict(o))
+        self._event("start", task=self.task.name, task_version=self.task.version, mode=self.mode, options=o.model_dump())
         try:
             if o.protocol == "official":
                 self._official(result)
@@ -444,9 +394,9 @@ class FunctionGenerator:
         except _Failed as exc:
             result.failure = str(exc)
         except LamarlError as exc:  # the server, the budget or the replay cache: a clear error for the caller
-            self._event("aborted", error=f"{type(exc).__name__}: {exc}", rounds=result.rounds, usage=dict(self._usage))
+            self._event("aborted", error=f"{type(exc).__name__}: {exc}", rounds=result.rounds, usage=self._usage.as_dict())
             raise
-        result.usage = dict(self._usage)
+        result.usage = self._usage.as_dict()
         result.prompt_parts = dict(self._parts)
         result.prompt_hash = self._prompt_hash
         if result.failure is None:
@@ -548,19 +498,10 @@ class FunctionGenerator:
         prompt = prompts.official_generation_prompt(self.task, self.mode, no_cot=o.no_cot, no_api=o.no_api)
         self._parts.update(prompt.parts)
         self._prompt_hash = prompt_hash(prompt.messages)
-        problem = None
-        for attempt in range(o.max_repairs + 1):
-            result.rounds = attempt + 1
-            reply = self._ask(prompt.messages, "official.generation", attempt=attempt)
-            try:
-                code, policy, reward = self._sources(reply.text)
-                plan = parse_official_plan(reply.text)
-                break
-            except ReplyFormatError as exc:
-                problem = str(exc)
-                self._event("format_error", tag="official.generation", attempt=attempt, problem=problem)
-        else:
-            raise _Failed(f"the generation reply was unusable in {o.max_repairs + 1} attempts: {problem}")
+        code, policy, reward, plan = self._reask(
+            prompt.messages, "official.generation", lambda text: (*self._sources(text), parse_official_plan(text)),
+            "generation", on_attempt=lambda attempt: setattr(result, "rounds", attempt + 1),
+        )
         result.policy_source, result.reward_source = policy, reward
         result.basic_skills, result.key_sub_goals = plan.basic_skills, plan.key_sub_goals
         problems = self.checker.check(policy, reward, self.mode)
@@ -569,18 +510,24 @@ class FunctionGenerator:
             raise _Failed("the generated functions are invalid: " + "; ".join(str(p) for p in problems[:5]))
         review = prompts.official_review_prompt(plan.basic_skills, plan.key_sub_goals, code)
         self._parts.update(review.parts)
-        for attempt in range(o.max_repairs + 1):
-            reply = self._ask(review.messages, "official.review", attempt=attempt)
-            try:
-                verdict = parse_official_review(reply.text)
-                break
-            except ReplyFormatError as exc:
-                problem = str(exc)
-                self._event("format_error", tag="official.review", attempt=attempt, problem=problem)
-        else:
-            raise _Failed(f"the review reply was unusable in {o.max_repairs + 1} attempts: {problem}")
+        verdict = self._reask(review.messages, "official.review", parse_official_review, "review")
         self._event("review", **verdict.model_dump())
         result.review = {**verdict.model_dump(), "reviewer": "llm (recorded, not acted on: official protocol)"}
+
+    def _reask(self, messages, tag: str, parse: Callable[[str], object], what: str, on_attempt=None):
+        """The official protocol's rule for an unusable reply: ask the same prompt again, with no feedback,
+        at most ``max_repairs`` more times."""
+        problem = None
+        for attempt in range(self.options.max_repairs + 1):
+            if on_attempt is not None:
+                on_attempt(attempt)
+            reply = self._ask(messages, tag, attempt=attempt)
+            try:
+                return parse(reply.text)
+            except ReplyFormatError as exc:
+                problem = str(exc)
+                self._event("format_error", tag=tag, attempt=attempt, problem=problem)
+        raise _Failed(f"the {what} reply was unusable in {self.options.max_repairs + 1} attempts: {problem}")
 
     # ------------------------------------------------------------------ output
     def _write(self, out: Path, result: GenerationResult) -> Path:
