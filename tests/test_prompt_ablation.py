@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from lamarl.errors import ConfigError
 from lamarl.functions.bundle import sample_snapshots
-from lamarl.functions.sandbox import Limits
+from lamarl.functions.safety import Limits
 from lamarl.llm.client import BudgetExceeded, Budget, OpenAICompatibleClient, RecordingClient, RetryPolicy
 from lamarl.functions.judge import Judge, JudgeConfig
 from lamarl.llm.pipeline import SandboxChecker

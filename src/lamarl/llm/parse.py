@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from lamarl.errors import LamarlError
-from lamarl.functions.sandbox import AST_LOCK
+from lamarl.functions.safety import AST_LOCK
 
 PYTHON_TAGS = {"python", "py", "python3", "py3"}
 #: imports of what the namespace already provides (``np``, ``math``); dropped rather than rejected
