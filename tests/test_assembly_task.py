@@ -8,16 +8,19 @@ values worked out by hand. Default sensing: r_sense 0.4, r_avoid 0.1 (collision 
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import pydantic
 import pytest
 import torch
 
 from conftest import make_task, pairs
-from lamarl.controllers import RandomController
+from lamarl.controllers import MeanShiftController, RandomController
 from lamarl.errors import ConfigError, InfeasibleShape
+from lamarl.functions.api import RobotAPI, snapshot_from_task
 from lamarl.shapes import get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
+from lamarl.tasks.base import Perception
 
 # Hand-built scene used by several tests (l_cell = 0.1: "inside" = nearest cell closer than 0.0707).
 #   r0 (0, 0)    v (0.1, 0)   nearest cell c0 at 0.03 -> inside
@@ -159,6 +162,43 @@ def test_official_layout_by_hand():
     close(cells[3, :4], [0.2, 0.0, 0.0, 0.35])
 
 
+@pytest.mark.parametrize("layout", ["paper", "official"])
+def test_unoccupied_cells_are_unoccupied_in_both_layouts(layout):
+    # r1 and r2 are outside the shape: the authors' observation lists c0 (r0's) and c2 (r1's) to them, but
+    # what is reported as *unoccupied* (info, the LLM-facing API) must leave those two out in both layouts
+    task = make_task(POS, cells=CELLS, l_cell=0.1, obs_layout=layout)  # at rest: a zero step moves nobody
+    info = task.step(torch.zeros(1, 4, 2))[-1]
+    free = {0: {1, 3}, 1: {1}, 2: {3}, 3: {4, 5}}  # the sensed cells nobody occupies (c1 is 0.41 from r2)
+    for i, expected in free.items():
+        assert set(info["unoccupied_cell_ids"][0, i].tolist()) - {-1} == expected, i
+    api = RobotAPI(snapshot_from_task(task))
+    assert as_set(api.get_unoccupied_cells_position(1).tolist()) == as_set([task.cells[0, 1].tolist()])
+    assert as_set(api.get_unoccupied_cells_position(2).tolist()) == as_set([task.cells[0, 3].tolist()])
+
+
+@pytest.mark.parametrize("layout", ["paper", "official"])
+def test_no_listed_unoccupied_cell_is_occupied_during_assembly(layout):
+    task = AssemblyTask(AssemblyConfig(shapes="R", obs_layout=layout), n_envs=4)
+    task.reset(seed=0)
+    ctrl = MeanShiftController()
+    for _ in range(40):  # robots inside, on the rim and outside, next to occupied cells
+        info = task.step(ctrl(task))[-1]
+        ids = info["unoccupied_cell_ids"]
+        listed = ids >= 0
+        occupied = torch.gather(info["occupied"], 1, ids.clamp_min(0).flatten(1)).view_as(ids)
+        assert listed.any() and not occupied[listed].any()
+
+
+def test_set_target_refreshes_the_perception():
+    task = AssemblyTask(AssemblyConfig(shapes=("R", "plus"), obs_layout="official"), n_envs=2)
+    task.reset(seed=0)
+    for env_index in ([1], None):
+        task.set_target(1, 0.5, (0.3, 0.0), env_index=env_index)
+        fresh = task.perceive()  # the official pick draws nothing: perceiving again gives the same
+        for f in fields(Perception):
+            assert torch.equal(getattr(task.perception, f.name), getattr(fresh, f.name)), f.name
+
+
 def test_fewer_neighbours_kept_than_in_range():
     task = scene(n_hn=1, n_hc=3)  # 6 + 4 + 6 = 16
     obs = task.observation()[0]
@@ -210,19 +250,19 @@ def test_official_evenly_spaced_pick():
     # ranks round(k * 10/3) = 0, 3, 7, 10 -> cells 1, 4, 8, 11 (ring angles 0, 90, 210, 300 degrees)
     ring = _ring(11)
     task = make_task([(0.0, 0.0)], cells=[(0.02, 0.0)] + ring, l_cell=0.1, obs_layout="official", n_hc=4)
-    assert task.perception.cell_ids[0, 0].tolist() == [1, 4, 8, 11]
+    assert task.perception.obs_cell_ids[0, 0].tolist() == [1, 4, 8, 11]
     obs = task.observation()[0, 0]
     close(obs[32:40], [c for k in (0, 3, 7, 10) for c in ring[k]])
     # first and last valid cell always kept, deterministic between calls
     task.perception = task.perceive()
-    assert task.perception.cell_ids[0, 0].tolist() == [1, 4, 8, 11]
+    assert task.perception.obs_cell_ids[0, 0].tolist() == [1, 4, 8, 11]
 
 
 def test_official_pick_lists_all_when_few():
     ring = _ring(3)
     task = make_task([(0.0, 0.0)], cells=[(0.02, 0.0)] + ring, l_cell=0.1, obs_layout="official", n_hc=4)
-    assert task.perception.cell_ids[0, 0].tolist() == [1, 2, 3, -1]
-    assert task.perception.cell_mask[0, 0].tolist() == [True, True, True, False]
+    assert task.perception.obs_cell_ids[0, 0].tolist() == [1, 2, 3, -1]
+    assert task.perception.obs_cell_mask[0, 0].tolist() == [True, True, True, False]
 
 
 def test_paper_random_subset_when_more_cells_than_slots():
@@ -231,7 +271,7 @@ def test_paper_random_subset_when_more_cells_than_slots():
     seen = set()
     for _ in range(20):
         task.perception = task.perceive()
-        ids = task.perception.cell_ids[0, 0].tolist()
+        ids = task.perception.obs_cell_ids[0, 0].tolist()
         assert len(set(ids)) == 4 and all(1 <= i <= 11 for i in ids)  # distinct, free, never c0
         seen.add(tuple(sorted(ids)))
         obs = task.observation()[0, 0, 30:]

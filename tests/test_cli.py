@@ -97,6 +97,7 @@ def one_line_error(result: subprocess.CompletedProcess, *needles: str) -> None:
         assert needle in result.stderr, result.stderr
 
 
+@pytest.mark.slow
 def test_zero_steps_or_envs_is_one_line():
     one_line_error(lamarl("simulate", "--steps", "0"), "--steps")
     one_line_error(lamarl("simulate", "--envs", "0"), "--envs")

@@ -16,7 +16,7 @@ from lamarl.controllers import (
     RuleController,
     cosine_kernel,
 )
-from lamarl.controllers.meanshift import equality_r_avoid
+from lamarl.controllers.terms import equality_r_avoid
 from lamarl.evaluate import evaluate_shapes
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
@@ -39,8 +39,8 @@ def test_equality_r_avoid():
     task = AssemblyTask(AssemblyConfig(shapes="R"), n_envs=2)
     task.reset(seed=0)
     # n_cell l_cell^2 = 1.6 m^2 = 30 pi r^2 -> r = 0.13029
-    close(equality_r_avoid(task).flatten(), [0.130294, 0.130294])
-    close(equality_r_avoid(task, 0.2).flatten(), [0.2, 0.2])
+    close(equality_r_avoid(task.state).flatten(), [0.130294, 0.130294])
+    close(equality_r_avoid(task.state, 0.2).flatten(), [0.2, 0.2])
 
 
 # ---------------------------------------------------------------------------------------------- output range
@@ -109,17 +109,17 @@ def test_meanshift_entering_far_from_shape():
     # force = clip(10 (u - v)) = (10 * 0.05, 10 * -0.03)
     task = make_task([(0.0, 0.0)], [(0.75, 0.03)], [(2.0, 0.0)])
     ctrl = MeanShiftController()
-    close(ctrl.desired_velocity(task), [[[10.0, 0.0]]])
+    close(ctrl.desired_velocity(task.state), [[[10.0, 0.0]]])
     close(ctrl(task), [[[0.5, -0.3]]])
 
 
 def test_meanshift_halo_grey_level():
     # 0.3 m outside, halo 0.6 m: grey = 0.5 -> u = 10 * 0.5 * unit = 5 (kernel radius r_sense 0.2: no cell in it)
     task = make_task([(0.0, 0.0)], cells=[(0.0, 0.3)], r_sense=0.2)
-    close(MeanShiftController().desired_velocity(task), [[[0.0, 5.0]]])
+    close(MeanShiftController().desired_velocity(task.state), [[[0.0, 5.0]]])
     task = make_task([(0.0, 0.0)], cells=[(0.0, -0.3), (5.0, 5.0)])
     # the cell (0, -0.3) is also within the kernel: fill + explore mean points add 20 * (0, -0.3)
-    close(MeanShiftController().desired_velocity(task), [[[0.0, -5.0 - 20 * 0.3]]], atol=1e-4)
+    close(MeanShiftController().desired_velocity(task.state), [[[0.0, -5.0 - 20 * 0.3]]], atol=1e-4)
 
 
 def test_meanshift_exploration_ignores_own_occupancy():
@@ -127,7 +127,7 @@ def test_meanshift_exploration_ignores_own_occupancy():
     # cells c0 (0.02, 0) under r0 and c1 (0.2, 0) under r1.
     task = make_task([(0.0, 0.0), (0.2, 0.05)], [(0.0, 0.0), (0.1, 0.0)], [(0.02, 0.0), (0.2, 0.0)])
     ctrl = MeanShiftController(MeanShiftConfig(r_avoid=0.1))
-    u = ctrl.desired_velocity(task)[0, 0]
+    u = ctrl.desired_velocity(task.state)[0, 0]
     w0, w1 = rho(0.02), rho(0.2)
     m_fill = (w0 * 0.02 + w1 * 0.2) / (w0 + w1)  # x offset of the fill mean point
     m_exp = 0.02  # c1 is occupied by the neighbour; c0 (own cell) stays a candidate
@@ -138,10 +138,10 @@ def test_meanshift_exploration_ignores_own_occupancy():
 def test_meanshift_avoidance():
     # two robots 0.15 apart, far (3 m) from the only cell; collision distance 2 * 0.1
     task = make_task([(-1.0, 0.0), (-0.85, 0.0)], cells=[(2.0, 0.0)])
-    u = MeanShiftController(MeanShiftConfig(r_avoid=0.1, k_avoid=25.0)).desired_velocity(task)
+    u = MeanShiftController(MeanShiftConfig(r_avoid=0.1, k_avoid=25.0)).desired_velocity(task.state)
     # entering (10, 0) each ; avoidance 25 (0.2/0.15 - 1) = 8.333 along p_i - p_j
     close(u, [[[10.0 - 25 / 3, 0.0], [10.0 + 25 / 3, 0.0]]], atol=1e-4)
-    default = MeanShiftController(MeanShiftConfig(r_avoid=0.1)).desired_velocity(task)  # k_avoid 5
+    default = MeanShiftController(MeanShiftConfig(r_avoid=0.1)).desired_velocity(task.state)  # k_avoid 5
     close(default, [[[10.0 - 5 / 3, 0.0], [10.0 + 5 / 3, 0.0]]], atol=1e-4)
 
 
@@ -199,3 +199,17 @@ def test_random_is_a_poor_baseline(letter_r_runs):
     assert (m2 > 200.0).all()
     assert (collisions > 20).all()
     assert (coverage < _final(letter_r_runs["rule"][1])[0] / 3).all()
+
+
+# ---------------------------------------------------------------------------------------------- shared terms
+def test_shared_terms_push_apart_and_pull_velocities_together():
+    from lamarl.controllers.terms import spring_repulsion, velocity_consensus
+
+    pos = torch.tensor([[[0.0, 0.0], [0.15, 0.0], [2.0, 0.0]]])
+    vel = torch.tensor([[[0.0, 0.0], [0.2, 0.0], [0.0, 1.0]]])
+    dist = torch.cdist(pos, pos).masked_fill(torch.eye(3, dtype=torch.bool), math.inf)
+    # d_c 0.2: (0.2 / 0.15 - 1) = 1/3 along p_i - p_j; the linear spring scales it by d = 0.15
+    close(spring_repulsion(pos, dist, 0.2, 3.0, unit=True, eps=1e-6), [[[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]])
+    close(spring_repulsion(pos, dist, 0.2, 3.0, unit=False, eps=1e-8), [[[-0.15, 0.0], [0.15, 0.0], [0.0, 0.0]]])
+    # towards the neighbours' mean velocity; r2 has no neighbour within 0.4
+    close(velocity_consensus(vel, dist < 0.4, 2.0), [[[0.4, 0.0], [-0.4, 0.0], [0.0, 0.0]]])

@@ -141,6 +141,7 @@ def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):
     assert "\n" not in str(exc.value) and "weights_only" not in str(exc.value)
 
 
+@pytest.mark.slow
 def test_kill_and_resume_finishes_all_episodes(tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "lamarl", "train", "--episodes", "24", "--envs", "1", "--episode-length", "20",
@@ -163,6 +164,7 @@ def test_kill_and_resume_finishes_all_episodes(tmp_path):
     assert episodes[-1] == 24
 
 
+@pytest.mark.slow
 def test_cli_errors_are_one_line(tmp_path):
     result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--method", "ppo", "--out", str(tmp_path / "x")],
                             capture_output=True, text=True)
@@ -281,6 +283,7 @@ def test_an_existing_run_directory_is_refused_and_default_names_are_unique(tmp_p
     assert f"--resume {tmp_path / 'run'}" in result.stderr
 
 
+@pytest.mark.slow
 def test_default_run_directory_names_the_bundle(tmp_path):
     result = lamarl_cli("train", "--episodes", "1", *TINY_CLI, "--functions", "authors", "--json", cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -311,6 +314,7 @@ def test_resume_without_checkpoint_restarts_and_resume_truncates_the_logs(tmp_pa
     assert [int(r["episode"]) for r in read_csv(run2 / "eval.csv")] == [4, 6]
 
 
+@pytest.mark.slow
 def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "lamarl", "train", "--episodes", "100000", *TINY_CLI,
@@ -327,6 +331,7 @@ def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
     assert Trainer.resume(run).episode > 0
 
 
+@pytest.mark.slow
 def test_a_log_file_gets_plain_progress_lines(tmp_path):
     result = lamarl_cli("train", "--episodes", "6", *TINY_CLI, "--log-every", "2", "--out", tmp_path / "run")
     assert result.returncode == 0, result.stderr[-2000:]
@@ -334,6 +339,7 @@ def test_a_log_file_gets_plain_progress_lines(tmp_path):
     assert [line.split()[2] for line in lines] == ["2/6", "4/6", "6/6"]
 
 
+@pytest.mark.slow
 def test_train_options_for_layout_shapes_and_robots(tmp_path):
     result = lamarl_cli("train", "--episodes", "1", *TINY_CLI, "--obs-layout", "paper", "--shapes", "L,plus",
                         "--robots", "12", "--set", "task.function_r_avoid=0.13", "--out", tmp_path / "run", timeout=120)
@@ -362,6 +368,7 @@ def test_policy_file_sets_up_its_own_task():
         policy.make_task(obs_layout="paper" if policy.task_config.obs_layout == "official" else "official")
 
 
+@pytest.mark.slow
 def test_the_readme_python_example_runs(capsys):
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     block = readme.split("## The Python API", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]

@@ -57,6 +57,7 @@ def recorder(out, url=None, mode="cache", cache=None, **budget):
                            mode=mode, budget=Budget(**budget), model="test-model")
 
 
+@pytest.mark.slow
 def test_ablation_table_resume_and_replay(tmp_path, judge, checker):
     out = tmp_path / "run"
     with ScriptedServer(responder=responder) as srv:

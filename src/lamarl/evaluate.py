@@ -1,8 +1,9 @@
 """One evaluation for every method: a controller or policy x shapes -> M1 / M2 table.
 
-A *controller* is any callable ``task -> action [n_envs, n_robots, 2]`` (Mean-shift, rule, random, a
-prior policy from a function bundle, a learned actor). Metrics are reported as mean (std) over the steps
-(and over ``n_envs`` independent initial states). Two protocols:
+A *controller* (:class:`lamarl.controllers.base.Controller`) is any callable ``task -> action
+[n_envs, n_robots, 2]`` reading the task's state view (Mean-shift, rule, random, a prior policy from a
+function bundle, a learned actor); the metrics read the same view. Metrics are reported as mean (std)
+over the steps (and over ``n_envs`` independent initial states). Two protocols:
 
 * ``per-shape``: each shape on its own at a fixed pose (no rotation, centred), ``steps`` steps from a
   seeded random start;
@@ -22,10 +23,10 @@ from typing import Callable, Iterable, Literal
 
 import torch
 
+from lamarl.controllers.base import Controller
 from lamarl.metrics import coverage_rate, official_uniformity_of_counts, uniformity_of_counts, voronoi_counts
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
-
-Controller = Callable[[AssemblyTask], torch.Tensor]
+from lamarl.tasks.base import StateView
 
 
 @dataclass
@@ -82,12 +83,13 @@ def boundary_cells(cells: torch.Tensor, cell_valid: torch.Tensor, l_cell: torch.
     return cell_valid & (adjacent.sum(-1) - 1 < 4)
 
 
-def collision_places(task: AssemblyTask, rim: torch.Tensor) -> torch.Tensor:
-    """``[E, 3]`` colliding pairs of the current state at entry, edge and interior."""
-    p = task.perception
-    close = torch.triu(p.pair_dist < 2.0 * task.config.r_avoid, diagonal=1)  # [E, N, N]
+def collision_places(state: StateView, rim: torch.Tensor) -> torch.Tensor:
+    """``[E, 3]`` colliding pairs of the state at entry, edge and interior (``rim``: :func:`boundary_cells`)."""
+    p = state.perception
+    close = torch.triu(p.pair_dist < 2.0 * state.r_avoid, diagonal=1)  # [E, N, N]
     outside = ~p.in_region
-    nearest = torch.cdist(task.pos, task.cells).masked_fill(~task.cell_valid.unsqueeze(1), float("inf")).argmin(-1)
+    d_cell = torch.cdist(state.position, state.cells).masked_fill(~state.cell_valid.unsqueeze(1), float("inf"))
+    nearest = d_cell.argmin(-1)
     near_rim = torch.gather(rim, 1, nearest)  # the robot sits on the outermost ring of cells
     pair = lambda flag: flag.unsqueeze(2) | flag.unsqueeze(1)
     entry = close & pair(outside)
@@ -102,9 +104,9 @@ def rollout(
 ) -> Rollout:
     """Run ``steps`` steps from the task's current state, recording metrics after every step."""
     cov, uni, unio, col, place, rew, shp = [], [], [], [], [], [], []
-    pos_log = [task.pos.clone()] if record else None
-    vel_log = [task.vel.clone()] if record else None
-    r_avoid = task.config.r_avoid
+    start = task.state
+    pos_log = [start.position.clone()] if record else None
+    vel_log = [start.velocity.clone()] if record else None
     sim_seconds = 0.0
     rim, rim_shapes = None, None
     with torch.no_grad():
@@ -113,19 +115,20 @@ def rollout(
             t0 = time.perf_counter()
             _, reward, _, _, info = task.step(action)
             sim_seconds += time.perf_counter() - t0
-            if rim is None or not torch.equal(rim_shapes, task.shape_index):  # the target changed
-                rim, rim_shapes = boundary_cells(task.cells, task.cell_valid, task.l_cell), task.shape_index.clone()
-            cov.append(coverage_rate(task.pos, task.cells, task.cell_valid, r_avoid))
-            counts = voronoi_counts(task.pos, task.cells, task.cell_valid)
+            s = task.state
+            if rim is None or not torch.equal(rim_shapes, s.shape_index):  # the target changed
+                rim, rim_shapes = boundary_cells(s.cells, s.cell_valid, s.l_cell), s.shape_index.clone()
+            cov.append(coverage_rate(s.position, s.cells, s.cell_valid, s.r_avoid))
+            counts = voronoi_counts(s.position, s.cells, s.cell_valid)
             uni.append(uniformity_of_counts(counts))
             unio.append(official_uniformity_of_counts(counts))
             col.append(info["n_collision_pairs"])
-            place.append(collision_places(task, rim))
+            place.append(collision_places(s, rim))
             rew.append(reward.float().mean(-1))
-            shp.append(task.shape_index.clone())
+            shp.append(s.shape_index.clone())
             if record:
-                pos_log.append(task.pos.clone())
-                vel_log.append(task.vel.clone())
+                pos_log.append(s.position.clone())
+                vel_log.append(s.velocity.clone())
             if progress:
                 progress(1)
     return Rollout(
@@ -207,15 +210,27 @@ Protocol = Literal["per-shape", "sequential"]
 PROTOCOLS: tuple[str, ...] = ("per-shape", "sequential")
 
 
-def _start(config: AssemblyConfig, shapes: tuple[str, ...], switch_every: int | None, n_envs: int, device: str,
-           reward_fn, seed: int) -> AssemblyTask:
-    """A task on ``shapes`` from a seeded random start, its first shape at the fixed evaluation pose."""
-    cfg = config.model_copy(update={"shapes": shapes, "switch_every": switch_every, "max_steps": None})
-    task = AssemblyTask(cfg, n_envs=n_envs, device=device, reward_fn=reward_fn)
-    task.reset(seed=seed)
-    task.set_target(0, 0.0, (0.0, 0.0))
-    task.perception = task.perceive()
-    return task
+@dataclass(frozen=True)
+class _Setup:
+    """What both protocols share: the task settings, the seeded start and the controller factory."""
+
+    make_controller: Callable[[AssemblyTask], Controller]
+    config: AssemblyConfig
+    seed: int
+    n_envs: int
+    device: str
+    reward_fn: Callable[[AssemblyTask], torch.Tensor] | None
+    record: bool
+
+    def run(self, shapes: tuple[str, ...], switch_every: int | None, steps: int,
+            progress: Callable[[int], None] | None = None) -> tuple[AssemblyTask, Rollout]:
+        """A task on ``shapes`` from the seeded random start, its first shape at the fixed evaluation pose
+        (no rotation, centred), rolled out for ``steps`` steps."""
+        cfg = self.config.model_copy(update={"shapes": shapes, "switch_every": switch_every, "max_steps": None})
+        task = AssemblyTask(cfg, n_envs=self.n_envs, device=self.device, reward_fn=self.reward_fn)
+        task.reset(seed=self.seed)
+        task.set_target(0, 0.0, (0.0, 0.0))
+        return task, rollout(task, self.make_controller(task), steps, record=self.record, progress=progress)
 
 
 def evaluate_shapes(
@@ -232,10 +247,10 @@ def evaluate_shapes(
     progress: Callable[[str], None] | None = None,
 ) -> tuple[list[ShapeResult], dict[str, Rollout]]:
     """The ``per-shape`` protocol: each shape on its own, fixed pose, ``steps`` steps from a seeded reset."""
+    setup = _Setup(make_controller, config, seed, n_envs, device, reward_fn, record)
     results, runs = [], {}
     for shape in shapes:
-        task = _start(config, (shape,), None, n_envs, device, reward_fn, seed)
-        run = rollout(task, make_controller(task), steps, record=record)
+        task, run = setup.run((shape,), None, steps)
         results.append(summarize(task.regions[0].name, run))
         runs[task.regions[0].name] = run
         if progress:
@@ -257,9 +272,8 @@ def evaluate_sequence(
     progress: Callable[[int], None] | None = None,
 ) -> tuple[list[ShapeResult], Rollout, AssemblyTask]:
     """The ``sequential`` protocol (Fig. 5): one swarm assembles ``shapes`` in turn, ``steps_per_shape`` each."""
-    task = _start(config, tuple(shapes), steps_per_shape, n_envs, device, reward_fn, seed)
-    controller = make_controller(task)
-    run = rollout(task, controller, steps_per_shape * len(shapes), record=record, progress=progress)
+    setup = _Setup(make_controller, config, seed, n_envs, device, reward_fn, record)
+    task, run = setup.run(tuple(shapes), steps_per_shape, steps_per_shape * len(shapes), progress)
     # metrics of step t belong to the shape targeted during that step (before a switch at its end)
     t = torch.arange(run.coverage.shape[0], device=run.coverage.device)
     segment = (t // steps_per_shape).unsqueeze(1).expand_as(run.coverage)

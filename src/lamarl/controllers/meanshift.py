@@ -9,7 +9,8 @@ Follows ``docs/meanshift.md`` (the authors' Matlab code) for the three velocity 
   cells (fill) and over the cells not occupied by a *neighbour* (explore; the robot itself is not counted),
   within the kernel radius ``r_sense`` (§3.2);
 * interaction ``v_int = k_avoid * sum_j (d_c/d - 1) unit(p_i - p_j)`` for neighbours closer than the
-  collision distance ``d_c = 2 r_avoid``, plus ``k_consensus * mean_j (v_j - v_i)`` (§3.3).
+  collision distance ``d_c = 2 r_avoid``, plus ``k_consensus * mean_j (v_j - v_i)`` (§3.3); both terms
+  are shared with the rule controller (:mod:`lamarl.controllers.terms`).
 
 Adaptation (stated, not hidden):
 
@@ -33,18 +34,11 @@ Adaptation (stated, not hidden):
 
 from __future__ import annotations
 
-import math
-
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from lamarl.tasks.assembly import AssemblyTask
-
-
-def cosine_kernel(distance: torch.Tensor, radius: float) -> torch.Tensor:
-    """``0.5 (1 + cos(pi d / r))`` for ``d <= r``, else 0 (Sun et al.'s weight)."""
-    w = 0.5 * (1.0 + torch.cos(math.pi * distance / radius))
-    return torch.where(distance <= radius, w, torch.zeros_like(w))
+from lamarl.controllers.terms import cosine_kernel, equality_r_avoid, spring_repulsion, velocity_consensus
+from lamarl.tasks.base import StateView, Task
 
 
 class MeanShiftConfig(BaseModel):
@@ -62,36 +56,24 @@ class MeanShiftConfig(BaseModel):
     )
 
 
-def equality_r_avoid(task: AssemblyTask, override: float | None = None) -> torch.Tensor:
-    """``[E, 1, 1]`` r_avoid making each env's shape area equal n_robot disks (Mean-shift's condition).
-
-    Mean-shift needs ``n_cell l_cell^2 = n_robot pi r_avoid^2`` and computes its own ``r_avoid`` per shape
-    (the paper's point 1 in "Results comparison"); collisions are still judged at the task's ``r_avoid``.
-    """
-    if override is not None:
-        return torch.full((task.n_envs, 1, 1), override, device=task.device)
-    area = task.cell_valid.sum(-1) * task.l_cell**2
-    return torch.sqrt(area / (task.config.n_robots * math.pi)).view(-1, 1, 1)
-
-
 class MeanShiftController:
     def __init__(self, config: MeanShiftConfig | None = None) -> None:
         self.config = config or MeanShiftConfig()
 
-    def desired_velocity(self, task: AssemblyTask) -> torch.Tensor:
+    def desired_velocity(self, state: StateView) -> torch.Tensor:
         """Mean-shift's velocity command ``u`` [E, N, 2] (m/s), before saturation."""
-        g, cfg, p = self.config, task.config, task.perception
-        pos, vel = task.pos, task.vel
+        g, p = self.config, state.perception
+        pos, vel = state.position, state.velocity
         # entering
         to_q = p.target_cell - pos
         dist_q = to_q.norm(dim=-1, keepdim=True)
         grey = (dist_q / g.halo_width).clamp(max=1.0) * (~p.in_region).unsqueeze(-1)
         v_ent = g.k_enter * grey * to_q / dist_q.clamp_min(1e-8)
         # exploration over the cells within the kernel radius
-        rel_c = task.cells.unsqueeze(1) - pos.unsqueeze(2)  # [E, N, C, 2]
+        rel_c = state.cells.unsqueeze(1) - pos.unsqueeze(2)  # [E, N, C, 2]
         d_c = rel_c.norm(dim=-1)
-        rho = cosine_kernel(d_c, cfg.r_sense) * task.cell_valid.unsqueeze(1)
-        r_avoid = equality_r_avoid(task, g.r_avoid)
+        rho = cosine_kernel(d_c, state.r_sense) * state.cell_valid.unsqueeze(1)
+        r_avoid = equality_r_avoid(state, g.r_avoid)
         near_cells = (d_c < r_avoid).to(pos.dtype)  # robot i covers the cell
         covered = near_cells.sum(1, keepdim=True) - near_cells  # covered by robots other than i
         rho_free = rho * (covered <= 0)
@@ -100,18 +82,13 @@ class MeanShiftController:
         v_exp = g.k_fill * m_fill + g.k_explore * m_exp
         # interaction
         d = p.pair_dist
-        away = pos.unsqueeze(2) - pos.unsqueeze(1)  # p_i - p_j
-        d_coll = 2.0 * r_avoid
-        mag = torch.where(d < d_coll, d_coll / d.clamp_min(1e-6) - 1.0, torch.zeros_like(d))
-        avoid = (mag.unsqueeze(-1) * away / d.clamp_min(1e-6).unsqueeze(-1)).sum(2)
-        near = (d <= cfg.r_sense).to(pos.dtype)
-        dv = vel.unsqueeze(1) - vel.unsqueeze(2)  # v_j - v_i
-        consensus = (near.unsqueeze(-1) * dv).sum(2) / near.sum(-1, keepdim=True).clamp_min(1.0)
-        return v_ent + v_exp + g.k_avoid * avoid + g.k_consensus * consensus
+        avoid = spring_repulsion(pos, d, 2.0 * r_avoid, g.k_avoid, unit=True, eps=1e-6)
+        consensus = velocity_consensus(vel, d <= state.r_sense, g.k_consensus)
+        return v_ent + v_exp + avoid + consensus
 
-    def __call__(self, task: AssemblyTask) -> torch.Tensor:
-        u = self.desired_velocity(task)
-        v_max = task.config.physics.v_max
+    def __call__(self, task: Task) -> torch.Tensor:
+        state = task.state
+        u = self.desired_velocity(state)
         speed = u.norm(dim=-1, keepdim=True)
-        u = u * (v_max / speed.clamp_min(1e-12)).clamp(max=1.0)
-        return (self.config.k_track * (u - task.vel)).clamp(-1.0, 1.0)
+        u = u * (state.v_max / speed.clamp_min(1e-12)).clamp(max=1.0)
+        return (self.config.k_track * (u - state.velocity)).clamp(-1.0, 1.0)

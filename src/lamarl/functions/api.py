@@ -18,9 +18,12 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+
+if TYPE_CHECKING:  # the snapshot side stays torch-free: the sandbox's child imports this module
+    from lamarl.tasks.base import Task
 
 Mode = Literal["robot", "batched"]
 MODES: tuple[Mode, ...] = ("robot", "batched")
@@ -81,24 +84,27 @@ class Snapshot:
         return Snapshot(**values)
 
 
-def snapshot_from_task(task) -> Snapshot:
-    """Copy the task's current perception into a :class:`Snapshot` (``task``: an ``AssemblyTask``)."""
-    p = task.perception
-    pos = task.pos.double()
+def snapshot_from_task(task: Task) -> Snapshot:
+    """Copy what the task's state view shows the robots into a :class:`Snapshot`.
+
+    The cells are the *unoccupied* sensed ones (``free_cell_*``), whatever the observation layout lists."""
+    state = task.state
+    p = state.perception
+    pos = state.position.double()
     target = pos.where(p.in_region.unsqueeze(-1), p.target_cell.double())
     to_np = lambda t: t.detach().cpu().numpy()
     return Snapshot(
         position=to_np(pos),
-        velocity=to_np(task.vel.double()),
+        velocity=to_np(state.velocity.double()),
         neighbor_ids=to_np(p.neighbor_ids.long()),
         neighbor_mask=to_np(p.neighbor_mask),
         target_cell=to_np(target),
         in_region=to_np(p.in_region),
-        cell_pos=to_np(p.cell_pos.double()),
-        cell_mask=to_np(p.cell_mask),
-        l_cell=to_np(task.l_cell.double()),
-        r_avoid=float(task.config.functions_r_avoid),
-        r_sense=float(task.config.r_sense),
+        cell_pos=to_np(p.free_cell_pos.double()),
+        cell_mask=to_np(p.free_cell_mask),
+        l_cell=to_np(state.l_cell.double()),
+        r_avoid=float(state.function_r_avoid),
+        r_sense=float(state.r_sense),
     )
 
 

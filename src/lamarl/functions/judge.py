@@ -57,7 +57,6 @@ PROBE_PASS_MIN = 0.9
 COVERAGE_RATIO_MIN = 0.8
 COLLISION_DISTANCES = (1.0, 1.5, 2.0)  # x r_avoid
 INTERIOR_TOLERANCES = (0.025, 0.035, 0.05, 0.07, 0.1)  # metres
-SUB_GOALS = ("region", "collision", "interior")
 SKILLS = ("attraction", "repulsion", "synchronization")
 
 
@@ -369,7 +368,7 @@ class Judge:
         return self.judge_sources(policy, reward, meta.mode)
 
     def judge_sources(self, policy_source: str | None, reward_source: str, mode: Mode) -> JudgeVerdict:
-        from lamarl.functions.sandbox import compile_functions
+        from lamarl.functions.safety import compile_functions
 
         try:
             compiled = compile_functions(policy_source, reward_source, mode)

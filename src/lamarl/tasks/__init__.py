@@ -1,1 +1,1 @@
-"""Tasks built on the physics core; each fills the contract reset / step / observation."""
+"""Tasks built on the physics core; each implements the contract of :mod:`lamarl.tasks.base`."""

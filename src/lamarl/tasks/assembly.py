@@ -21,7 +21,13 @@ Observation Space (``obs_layout="paper"``, 6 + 4 n_hn + 2 n_hc = 190 numbers):
     ``obs_layout="official"`` (192) follows the authors' code (docs/authors_code.md#observation): it adds the target's
     relative velocity (``-v`` outside, 0 inside) after the target position, lists every sensed cell while
     the robot is outside the shape (unoccupied cells only once inside), and picks ``n_hc`` cells at evenly
-    spaced ranks of the cell-index order instead of at random.
+    spaced ranks of the cell-index order instead of at random. What the basic APIs and
+    ``info["unoccupied_cell_ids"]`` report as unoccupied cells is unoccupied in both layouts (the same pick
+    rule over the unoccupied sensed cells only), so there the two lists differ for a robot outside.
+
+State:
+    ``task.state`` is a read-only :class:`~lamarl.tasks.base.StateView` (positions, velocities, cells,
+    perception); controllers, bundles and metrics read it (the contract of :mod:`lamarl.tasks.base`).
 
 Rewards:
     The task has no reward of its own: ``reward_fn(task) -> [n_envs, n_robots]`` (a function bundle, a
@@ -40,7 +46,7 @@ Episode End:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from typing import Callable, Literal
 
 import torch
@@ -49,10 +55,10 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from lamarl.errors import ConfigError
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
 from lamarl.sim.physics import PhysicsConfig, integrate
+from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
 
 ObsLayout = Literal["paper", "official"]
 InitMode = Literal["mixed", "arena", "cluster"]
-EnvIndex = torch.Tensor | list[int] | None
 
 
 class AssemblyConfig(BaseModel):
@@ -100,26 +106,6 @@ class AssemblyConfig(BaseModel):
         return 6 + 4 * self.n_hn + 2 * self.n_hc + extra
 
 
-@dataclass
-class Perception:
-    """What each robot senses in the current state (computed once per step, shared by obs, APIs, rewards).
-
-    Shapes: E = n_envs, N = n_robots, K = n_hn, M = n_hc, C = max cells per shape.
-    """
-
-    neighbor_ids: torch.Tensor  # [E, N, K] long, nearest first, -1 padded
-    neighbor_mask: torch.Tensor  # [E, N, K] bool
-    pair_dist: torch.Tensor  # [E, N, N] robot-robot distances (inf on the diagonal)
-    target_cell: torch.Tensor  # [E, N, 2] world position of the nearest cell
-    in_region: torch.Tensor  # [E, N] bool, nearest cell within half a cell diagonal
-    occupied: torch.Tensor  # [E, C] bool, some robot within r_avoid of the cell
-    cell_ids: torch.Tensor  # [E, N, M] long, sensed (unoccupied) cells listed in the observation, -1 pad
-    cell_mask: torch.Tensor  # [E, N, M] bool
-    cell_pos: torch.Tensor  # [E, N, M, 2] world positions of the listed cells (0 where padded)
-    collisions: torch.Tensor  # [E, N] bool, another robot closer than 2 r_avoid
-    n_collision_pairs: torch.Tensor  # [E] long, robot pairs closer than 2 r_avoid
-
-
 def _as_index(env_index: EnvIndex, n_envs: int, device: torch.device) -> torch.Tensor:
     """None -> all envs; a bool mask or a list/tensor of indices -> long index tensor."""
     if env_index is None:
@@ -136,7 +122,7 @@ def _as_index(env_index: EnvIndex, n_envs: int, device: torch.device) -> torch.T
 
 
 class AssemblyTask:
-    """Batched shape assembly: ``reset(seed=..., env_index=...)`` and ``step(action)``.
+    """Batched shape assembly, a :class:`~lamarl.tasks.base.Task`: ``reset(seed=..., env_index=...)``, ``step(action)``.
 
     One ``torch.Generator`` (on the task's device) drives every random draw; ``reset(seed=s)`` reseeds it.
     """
@@ -192,6 +178,28 @@ class AssemblyTask:
         self.cell_valid = torch.zeros(E, c_max, dtype=torch.bool, device=self.device)
         self.l_cell = torch.zeros(E, **f32)
         self.perception: Perception | None = None
+        self.metadata = {"name": "assembly", "obs_layout": cfg.obs_layout, "dt": cfg.physics.dt}
+
+    # ------------------------------------------------------------------ the contract's read-only side
+    @property
+    def state(self) -> StateView:
+        """The current state, read-only (the task's own tensors: see :class:`~lamarl.tasks.base.StateView`)."""
+        cfg = self.config
+        return StateView(
+            position=self.pos, velocity=self.vel, cells=self.cells, cell_valid=self.cell_valid, l_cell=self.l_cell,
+            shape_index=self.shape_index, elapsed=self.elapsed, perception=self.perception, r_avoid=cfg.r_avoid,
+            r_sense=cfg.r_sense, function_r_avoid=cfg.functions_r_avoid, v_max=cfg.physics.v_max,
+        )
+
+    @property
+    def observation_space(self) -> Box:
+        """``[E, N, obs_dim]`` float32, unbounded (absolute positions, relative offsets in m, velocities in m/s)."""
+        return Box((self.n_envs, self.config.n_robots, self.config.obs_dim), -math.inf, math.inf)
+
+    @property
+    def action_space(self) -> Box:
+        """``[E, N, 2]`` float32 forces (N) in [-1, 1]; ``step`` clips larger ones."""
+        return Box((self.n_envs, self.config.n_robots, 2), -1.0, 1.0)
 
     # ------------------------------------------------------------------ randomness helpers
     def _uniform(self, shape: tuple[int, ...], low: float | torch.Tensor, high: float | torch.Tensor) -> torch.Tensor:
@@ -206,8 +214,13 @@ class AssemblyTask:
         offset: tuple[float, float] | torch.Tensor = (0.0, 0.0),
         env_index: EnvIndex = None,
     ) -> None:
-        """Place shape ``shapes[shape_index]`` with the given pose (radians, metres) in some envs."""
-        idx = _as_index(env_index, self.n_envs, self.device)
+        """Place shape ``shapes[shape_index]`` with the given pose (radians, metres) in some envs, and
+        perceive it there (the other envs keep their perception)."""
+        self._place_target(shape_index, rotation, offset, _as_index(env_index, self.n_envs, self.device))
+        self._refresh(env_index)
+
+    def _place_target(self, shape_index, rotation, offset, idx: torch.Tensor) -> None:
+        """``set_target`` without perceiving: reset and step perceive once the robots have moved too."""
         n = idx.numel()
         s = torch.as_tensor(shape_index, device=self.device).long().expand(n)
         if s.numel() and (s.min() < 0 or s.max() >= len(self.regions)):
@@ -242,7 +255,7 @@ class AssemblyTask:
         else:
             rot = torch.zeros(n, device=self.device)
             off = torch.zeros(n, 2, device=self.device)
-        self.set_target(s, rot, off, idx)
+        self._place_target(s, rot, off, idx)
         inner = half - cfg.physics.body_radius
         arena = self._uniform((n, N, 2), -inner, inner)
         centre = self._uniform((n, 1, 2), -min(1.4, half - 1.0), min(1.4, half - 1.0))
@@ -256,13 +269,19 @@ class AssemblyTask:
         self.pos[idx] = torch.where(use_arena, arena, cluster)
         self.vel[idx] = self._uniform((n, N, 2), -cfg.init_speed, cfg.init_speed)
         self.elapsed[idx] = 0
+        self._refresh(env_index)
+        return self.observation(), self._info()
+
+    def _refresh(self, env_index: EnvIndex) -> None:
+        """Perceive again in the envs of ``env_index`` (all: None); the others keep their perception (and
+        their random cell subsets) untouched."""
         fresh = self.perceive()
         if env_index is None or self.perception is None:
             self.perception = fresh
-        else:  # other envs keep their perception (and their random cell subsets) untouched
-            for f in fields(Perception):
-                getattr(self.perception, f.name)[idx] = getattr(fresh, f.name)[idx]
-        return self.observation(), self._info()
+            return
+        idx = _as_index(env_index, self.n_envs, self.device)
+        for f in fields(Perception):
+            getattr(self.perception, f.name)[idx] = getattr(fresh, f.name)[idx]
 
     def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Apply active forces ``action`` [E, N, 2]; returns (obs, reward, terminated, truncated, info)."""
@@ -279,7 +298,7 @@ class AssemblyTask:
             switch = ((self.elapsed > 0) & (self.elapsed % k == 0)).nonzero().flatten()
             if switch.numel():
                 nxt = (self.shape_index[switch] + 1) % len(self.regions)
-                self.set_target(nxt, self.rotation[switch], self.offset[switch], switch)
+                self._place_target(nxt, self.rotation[switch], self.offset[switch], switch)
         self.pos, self.vel = integrate(self.pos, self.vel, action, self.config.physics)
         self.elapsed += 1
         self.perception = self.perceive()
@@ -301,7 +320,7 @@ class AssemblyTask:
             "n_collision_pairs": p.n_collision_pairs,
             "neighbor_ids": p.neighbor_ids,
             "target_cell": p.target_cell,
-            "unoccupied_cell_ids": p.cell_ids,
+            "unoccupied_cell_ids": p.free_cell_ids,
             "occupied": p.occupied,
         }
 
@@ -335,16 +354,14 @@ class AssemblyTask:
         in_region = near_cd < (math.sqrt(2.0) / 2.0) * self.l_cell[:, None]
         occupied = (d_cell < cfg.r_avoid).any(1)  # [E, C]
         sensed = d_cell < cfg.r_sense
-        if cfg.obs_layout == "official":
-            listable = sensed & (~occupied[:, None, :] | ~in_region[:, :, None])
-            cell_ids, cell_mask = self._evenly_spaced(listable, cfg.n_hc)
+        free = sensed & ~occupied[:, None, :]
+        if cfg.obs_layout == "official":  # outside the shape the authors' observation lists occupied cells too
+            obs_ids, obs_mask = self._evenly_spaced(free | (sensed & ~in_region[:, :, None]), cfg.n_hc)
+            free_ids, free_mask = self._evenly_spaced(free, cfg.n_hc)
+            obs_pos, free_pos = self._cell_positions(obs_ids, obs_mask), self._cell_positions(free_ids, free_mask)
         else:
-            listable = sensed & ~occupied[:, None, :]
-            cell_ids, cell_mask = self._random_subset(listable, cfg.n_hc)
-        safe = cell_ids.clamp_min(0)
-        cell_pos = torch.gather(
-            self.cells.unsqueeze(1).expand(E, N, -1, 2), 2, safe.unsqueeze(-1).expand(E, N, cfg.n_hc, 2)
-        ) * cell_mask.unsqueeze(-1)
+            obs_ids, obs_mask = free_ids, free_mask = self._random_subset(free, cfg.n_hc)
+            obs_pos = free_pos = self._cell_positions(obs_ids, obs_mask)
         return Perception(
             neighbor_ids=neighbor_ids,
             neighbor_mask=nmask,
@@ -352,12 +369,23 @@ class AssemblyTask:
             target_cell=target_cell,
             in_region=in_region,
             occupied=occupied,
-            cell_ids=cell_ids,
-            cell_mask=cell_mask,
-            cell_pos=cell_pos,
+            obs_cell_ids=obs_ids,
+            obs_cell_mask=obs_mask,
+            obs_cell_pos=obs_pos,
+            free_cell_ids=free_ids,
+            free_cell_mask=free_mask,
+            free_cell_pos=free_pos,
             collisions=collisions,
             n_collision_pairs=torch.triu(collide_pairs, diagonal=1).sum((1, 2)),
         )
+
+    def _cell_positions(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """``[E, N, M, 2]`` world positions of the cells ``ids`` ``[E, N, M]`` (0 where ``mask`` is False)."""
+        E, N, M = ids.shape
+        safe = ids.clamp_min(0)
+        return torch.gather(
+            self.cells.unsqueeze(1).expand(E, N, -1, 2), 2, safe.unsqueeze(-1).expand(E, N, M, 2)
+        ) * mask.unsqueeze(-1)
 
     def _random_subset(self, valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Up to ``m`` valid cells per robot, a uniform random subset when more (one key per cell and step)."""
@@ -403,7 +431,8 @@ class AssemblyTask:
         neighbours = torch.cat([rel_p, rel_v], -1).reshape(E, N, 4 * cfg.n_hn)
         inside = p.in_region.unsqueeze(-1)
         target_rel = torch.where(inside, torch.zeros_like(self.pos), p.target_cell - self.pos)
-        cells_rel = ((p.cell_pos - self.pos.unsqueeze(2)) * p.cell_mask.unsqueeze(-1)).reshape(E, N, 2 * cfg.n_hc)
+        cells_rel = (p.obs_cell_pos - self.pos.unsqueeze(2)) * p.obs_cell_mask.unsqueeze(-1)
+        cells_rel = cells_rel.reshape(E, N, 2 * cfg.n_hc)
         parts = [self.pos, self.vel, neighbours, target_rel]
         if cfg.obs_layout == "official":
             parts.append(torch.where(inside, torch.zeros_like(self.vel), -self.vel))
