@@ -43,9 +43,9 @@ def main() -> None:
         task = AssemblyTask(n_envs=n_envs)
         task.reset(seed=0)
         snap = snapshot_from_task(task)
-        t_snap = median_ms(lambda: snapshot_from_task(task), repeats)
-        t_robot = median_ms(lambda: (robot.policy(snap), robot.reward(snap)), repeats)
-        t_batch = median_ms(lambda: (batched.policy(snap), batched.reward(snap)), repeats)
+        t_snap = median_ms(lambda task=task: snapshot_from_task(task), repeats)
+        t_robot = median_ms(lambda snap=snap: (robot.policy(snap), robot.reward(snap)), repeats)
+        t_batch = median_ms(lambda snap=snap: (batched.policy(snap), batched.reward(snap)), repeats)
         print(f"| {n_envs} | {t_snap:.2f} | {t_robot:.2f} | {t_batch:.2f} | {t_robot / t_batch:.1f}x |")
 
 

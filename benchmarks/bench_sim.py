@@ -25,7 +25,7 @@ import argparse
 import platform
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -141,7 +141,9 @@ def per_robot_reference_step(pos, vel, act, cells, rng, r_avoid=0.1, r_sense=0.4
                     force[i] += 30.0 * (0.07 - dist) * d / dist
     for axis in range(2):
         low, high = 0.035 - (pos[:, axis] + 2.4), 0.035 - (2.4 - pos[:, axis])
-        force[:, axis] += 100.0 * (np.maximum(low, 0) - np.maximum(high, 0)) - 5.0 * ((low > 0) | (high > 0)) * vel[:, axis]
+        force[:, axis] += (
+            100.0 * (np.maximum(low, 0) - np.maximum(high, 0)) - 5.0 * ((low > 0) | (high > 0)) * vel[:, axis]
+        )
     vel = np.clip(vel + force * 0.1, -0.8, 0.8)
     pos = pos + vel * 0.1
     occupied = np.zeros(len(cells), dtype=bool)
@@ -200,9 +202,11 @@ def main(argv: list[str] | None = None) -> None:
     gen = torch.Generator(device=device).manual_seed(0)
 
     print(f"# lamarl simulator benchmark{' (--quick)' if args.quick else ''}\n")
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), device {device}, "
-          f"{platform.processor() or platform.machine()}, python {platform.python_version()}; "
-          f"median of {repeats} repeats; robot-steps/s = n_envs * N * steps / s\n")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), device {device}, "
+        f"{platform.processor() or platform.machine()}, python {platform.python_version()}; "
+        f"median of {repeats} repeats; robot-steps/s = n_envs * N * steps / s\n"
+    )
 
     print("| N | n_envs | physics only (robot-steps/s) | task.step with obs (robot-steps/s) | task.step ms/step |")
     print("|---:|---:|---:|---:|---:|")
@@ -233,8 +237,10 @@ def main(argv: list[str] | None = None) -> None:
         print(f"| Mean-shift + task.step | 30 | {E} | {fmt_rate(s, E, 30)} | {s * 1e3:.2f} |", flush=True)
 
     ref = bench_reference(repeats, steps=20 if args.quick else 100)
-    print("\nBaseline measured in this run: the same step written robot by robot in numpy (the authors' "
-          f"structure), N = 30, 1 env: {fmt_rate(ref, 1, 30)} robot-steps/s ({ref * 1e3:.2f} ms/step).")
+    print(
+        "\nBaseline measured in this run: the same step written robot by robot in numpy (the authors' "
+        f"structure), N = 30, 1 env: {fmt_rate(ref, 1, 30)} robot-steps/s ({ref * 1e3:.2f} ms/step)."
+    )
     print("| N = 30 | n_envs | task.step speed-up over the per-robot baseline |")
     print("|---|---:|---:|")
     for E in N_ENVS:
@@ -242,11 +248,13 @@ def main(argv: list[str] | None = None) -> None:
             ratio = (E / results[("task", 30, E)]) / (1 / ref)
             print(f"| task.step with obs | {E} | {ratio:.1f}x |")
 
-    print("\nms/step at n_envs=1, N=30: "
-          f"physics {results[('physics', 30, 1)] * 1e3:.3f} ms, "
-          f"task.step {results[('task', 30, 1)] * 1e3:.3f} ms, "
-          f"Mean-shift + task.step {results[('meanshift', 30, 1)] * 1e3:.3f} ms "
-          f"(a 200-step episode: {results[('task', 30, 1)] * 200:.2f} s of task.step)")
+    print(
+        "\nms/step at n_envs=1, N=30: "
+        f"physics {results[('physics', 30, 1)] * 1e3:.3f} ms, "
+        f"task.step {results[('task', 30, 1)] * 1e3:.3f} ms, "
+        f"Mean-shift + task.step {results[('meanshift', 30, 1)] * 1e3:.3f} ms "
+        f"(a 200-step episode: {results[('task', 30, 1)] * 200:.2f} s of task.step)"
+    )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from lamarl.learn.train import Trainer, TrainConfig
+from lamarl.learn.train import TrainConfig, Trainer
 
 
 def one_iteration(envs: int, preset: str, repeats: int, precision: str = "fp32") -> dict:
@@ -32,7 +32,9 @@ def one_iteration(envs: int, preset: str, repeats: int, precision: str = "fp32")
             trainer.rollout()
             trainer.train_steps()
             per_episode.append((time.perf_counter() - t0) / envs)
-            parts.append({k: (trainer.timing[k] - before[k]) / envs for k in ("simulation", "functions", "policy", "updates")})
+            parts.append(
+                {k: (trainer.timing[k] - before[k]) / envs for k in ("simulation", "functions", "policy", "updates")}
+            )
     split = {k: statistics.median(p[k] for p in parts) for k in parts[0]}
     return {"envs": envs, "precision": precision, "seconds_per_episode": statistics.median(per_episode), **split}
 
@@ -50,12 +52,16 @@ def main() -> None:
     rows.append(one_iteration(configs[-1], args.preset, repeats, precision="bf16"))
     base = rows[0]["seconds_per_episode"]
     print(f"torch threads: {args.threads}, preset: {args.preset}, medians of {repeats} iterations\n")
-    print("| envs | updates | s / episode | x vs 1 env | simulation | functions | policy | updates | 3000 episodes (min) |")
+    print(
+        "| envs | updates | s / episode | x vs 1 env | simulation | functions | policy | updates | 3000 episodes (min) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['envs']} | {r['precision']} | {r['seconds_per_episode']:.3f} | {base / r['seconds_per_episode']:.2f} | "
-              f"{r['simulation']:.3f} | {r['functions']:.3f} | {r['policy']:.3f} | {r['updates']:.3f} | "
-              f"{3000 * r['seconds_per_episode'] / 60:.1f} |")
+        print(
+            f"| {r['envs']} | {r['precision']} | {r['seconds_per_episode']:.3f} | {base / r['seconds_per_episode']:.2f} | "
+            f"{r['simulation']:.3f} | {r['functions']:.3f} | {r['policy']:.3f} | {r['updates']:.3f} | "
+            f"{3000 * r['seconds_per_episode'] / 60:.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -58,7 +58,6 @@ def pairs(flat: torch.Tensor) -> list[tuple[float, float]]:
     return [(float(a), float(b)) for a, b in flat.reshape(-1, 2).tolist()]
 
 
-
 @pytest.fixture
 def tmp_png(tmp_path):
     """Factory: write a PIL image to a .png file in tmp_path and return its path."""

@@ -13,8 +13,8 @@ from dataclasses import fields
 import pydantic
 import pytest
 import torch
-
 from conftest import make_task, pairs
+
 from lamarl.controllers import MeanShiftController, RandomController
 from lamarl.errors import ConfigError, InfeasibleShape
 from lamarl.functions.api import RobotAPI, snapshot_from_task
@@ -46,8 +46,9 @@ def scene(**cfg):
 
 
 def close(a, b, atol=1e-6):
-    torch.testing.assert_close(torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32),
-                               atol=atol, rtol=0)
+    torch.testing.assert_close(
+        torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32), atol=atol, rtol=0
+    )
 
 
 def as_set(xy, ndigits=5):
@@ -425,8 +426,15 @@ def test_wrong_action_shape_is_a_config_error(shape):
 
 
 def test_info_keys():
-    expected = {"in_region", "collisions", "n_collision_pairs", "neighbor_ids", "target_cell",
-                "unoccupied_cell_ids", "occupied"}
+    expected = {
+        "in_region",
+        "collisions",
+        "n_collision_pairs",
+        "neighbor_ids",
+        "target_cell",
+        "unoccupied_cell_ids",
+        "occupied",
+    }
     _, info = AssemblyTask(AssemblyConfig(shapes="R"), n_envs=2).reset(seed=0)
     assert expected <= set(info)
     assert info["occupied"].shape == (2, get_shape("R").n_cell)
@@ -475,8 +483,9 @@ def test_sequential_mode_advances_shape_index():
     cfg = AssemblyConfig(shapes=("A", "B", "C"), n_robots=4, switch_every=3, max_steps=None)
     task = AssemblyTask(cfg, n_envs=2)
     task.reset(seed=0)
-    task.set_target(torch.tensor([0, 2]), rotation=torch.tensor([0.0, 0.3]), offset=torch.tensor([[0.0, 0.0],
-                                                                                                   [0.2, -0.1]]))
+    task.set_target(
+        torch.tensor([0, 2]), rotation=torch.tensor([0.0, 0.3]), offset=torch.tensor([[0.0, 0.0], [0.2, -0.1]])
+    )
     rot, off = task.rotation.clone(), task.offset.clone()
     history = []
     for _ in range(7):

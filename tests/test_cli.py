@@ -61,8 +61,27 @@ def test_infeasible_swarm_is_a_clear_error():
 
 def test_simulate_sequence_json_and_media(tmp_path):
     png, gif = tmp_path / "traj.png", tmp_path / "run.gif"
-    result = runner.invoke(app, ["simulate", "--controller", "meanshift", "--shape", "R", "--shape", "plus",
-                                 "--steps", "15", "--envs", "2", "--png", str(png), "--gif", str(gif), "--json"])
+    result = runner.invoke(
+        app,
+        [
+            "simulate",
+            "--controller",
+            "meanshift",
+            "--shape",
+            "R",
+            "--shape",
+            "plus",
+            "--steps",
+            "15",
+            "--envs",
+            "2",
+            "--png",
+            str(png),
+            "--gif",
+            str(gif),
+            "--json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert [r["shape"] for r in doc["results"]] == ["R", "plus"]
@@ -71,8 +90,9 @@ def test_simulate_sequence_json_and_media(tmp_path):
 
 
 def test_simulate_prior_reports_reward():
-    result = runner.invoke(app, ["simulate", "--controller", "prior", "--functions", "paper", "--shape", "O",
-                                 "--steps", "10", "--json"])
+    result = runner.invoke(
+        app, ["simulate", "--controller", "prior", "--functions", "paper", "--shape", "O", "--steps", "10", "--json"]
+    )
     assert result.exit_code == 0, result.output
     assert 0 <= json.loads(result.stdout)["results"][0]["mean_reward"] <= 1
     result = lamarl("simulate", "--controller", "prior", "--steps", "1")
@@ -123,11 +143,14 @@ def test_height_scaling_simulates():
 
 def test_pictures_go_into_folders_that_do_not_exist_yet(tmp_path):
     deep = tmp_path / "a" / "b"
-    result = runner.invoke(app, ["simulate", "--shape", "O", "--steps", "5", "--png", str(deep / "s.png"),
-                                 "--gif", str(deep / "g" / "s.gif")])
+    result = runner.invoke(
+        app,
+        ["simulate", "--shape", "O", "--steps", "5", "--png", str(deep / "s.png"), "--gif", str(deep / "g" / "s.gif")],
+    )
     assert result.exit_code == 0, result.output
-    result = runner.invoke(app, ["eval", "--controller", "rule", "--shapes", "O", "--steps", "5",
-                                 "--png", str(deep / "e" / "e.png")])
+    result = runner.invoke(
+        app, ["eval", "--controller", "rule", "--shapes", "O", "--steps", "5", "--png", str(deep / "e" / "e.png")]
+    )
     assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["shapes", "render", "plus", "-o", str(deep / "r" / "plus.png")])
     assert result.exit_code == 0, result.output
@@ -148,14 +171,30 @@ def test_eval_pictures_show_the_rollouts_of_the_table(tmp_path):
     # per-shape: the animation is the first shape's own rollout (11 states, a frame every 5 steps -> 3 frames),
     # not a re-simulation of all shapes in sequence
     gif = tmp_path / "first.gif"
-    result = runner.invoke(app, ["eval", "--controller", "meanshift", "--shapes", "R,L", "--steps", "10",
-                                 "--gif", str(gif), "--json"])
+    result = runner.invoke(
+        app, ["eval", "--controller", "meanshift", "--shapes", "R,L", "--steps", "10", "--gif", str(gif), "--json"]
+    )
     assert result.exit_code == 0, result.output
     with Image.open(gif) as img:
         assert img.n_frames == 3
     seq = tmp_path / "seq.gif"
-    result = runner.invoke(app, ["eval", "--controller", "meanshift", "--shapes", "R,L", "--steps", "10",
-                                 "--protocol", "sequential", "--gif", str(seq), "--json"])
+    result = runner.invoke(
+        app,
+        [
+            "eval",
+            "--controller",
+            "meanshift",
+            "--shapes",
+            "R,L",
+            "--steps",
+            "10",
+            "--protocol",
+            "sequential",
+            "--gif",
+            str(seq),
+            "--json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     with Image.open(seq) as img:
         assert img.n_frames == 5  # the whole sequence: 21 states
@@ -165,27 +204,45 @@ def test_eval_protocols_and_collision_keys():
     keys = {"collisions_per_step", "collisions_per_step_last_100", "m2_official_mean", "m2n_mean", "m1_mean"}
     docs = {}
     for protocol in ("per-shape", "sequential"):
-        result = runner.invoke(app, ["eval", "--controller", "rule", "--shapes", "R,O", "--steps", "6",
-                                     "--protocol", protocol, "--json"])
+        result = runner.invoke(
+            app, ["eval", "--controller", "rule", "--shapes", "R,O", "--steps", "6", "--protocol", protocol, "--json"]
+        )
         assert result.exit_code == 0, result.output
         docs[protocol] = json.loads(result.stdout)
         assert docs[protocol]["protocol"] == protocol
         assert keys <= set(docs[protocol]["results"][0])
     # the sequential swarm starts O where R left it: a different run from O's own seeded start
     assert docs["per-shape"]["results"][1]["m1_mean"] != docs["sequential"]["results"][1]["m1_mean"]
-    result = runner.invoke(app, ["eval", "--controller", "rule", "--shapes", "O", "--steps", "3", "--robots", "12", "--json"])
+    result = runner.invoke(
+        app, ["eval", "--controller", "rule", "--shapes", "O", "--steps", "3", "--robots", "12", "--json"]
+    )
     assert result.exit_code == 0 and json.loads(result.stdout)["robots"] == 12
     assert lamarl("eval", "--controller", "rule", "--protocol", "zigzag").returncode == 2
 
 
 def test_avg_row_averages_every_column():
-    from lamarl.evaluate import average_row, ShapeResult
+    from lamarl.evaluate import ShapeResult, average_row
 
-    fields = dict(m1_std=0, m2_mean=0, m2_std=0, m2_official_mean=0, m2_official_std=0, collision_steps=0,
-                  m1_last_100=0, m2_last_100=0,
-                  collisions_per_step_last_100=0, collisions_entry=0, collisions_edge=0, collisions_interior=0,
-                  mean_reward=0, steps=300, n_envs=1)
-    rows = [ShapeResult(shape="a", m1_mean=0.2, collisions=10, collisions_per_step=1.0, **fields),
-            ShapeResult(shape="b", m1_mean=0.4, collisions=30, collisions_per_step=3.0, **fields)]
+    fields = dict(
+        m1_std=0,
+        m2_mean=0,
+        m2_std=0,
+        m2_official_mean=0,
+        m2_official_std=0,
+        collision_steps=0,
+        m1_last_100=0,
+        m2_last_100=0,
+        collisions_per_step_last_100=0,
+        collisions_entry=0,
+        collisions_edge=0,
+        collisions_interior=0,
+        mean_reward=0,
+        steps=300,
+        n_envs=1,
+    )
+    rows = [
+        ShapeResult(shape="a", m1_mean=0.2, collisions=10, collisions_per_step=1.0, **fields),
+        ShapeResult(shape="b", m1_mean=0.4, collisions=30, collisions_per_step=3.0, **fields),
+    ]
     avg = average_row(rows)
     assert (avg.m1_mean, avg.collisions, avg.collisions_per_step) == pytest.approx((0.3, 20.0, 2.0))

@@ -19,27 +19,63 @@ def test_compare_runs_every_method_with_the_same_protocol():
 
 
 def test_compare_cli_writes_tables(tmp_path):
-    result = CliRunner().invoke(app, ["experiment", "compare", "--methods", "rule,prior", "--shapes", "plus",
-                                      "--steps", "5", "-o", str(tmp_path), "--json"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "experiment",
+            "compare",
+            "--methods",
+            "rule,prior",
+            "--shapes",
+            "plus",
+            "--steps",
+            "5",
+            "-o",
+            str(tmp_path),
+            "--json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert set(doc["avg"]) == {"rule", "prior"}
     text = (tmp_path / "table.md").read_text()
     assert text.startswith("Produced by `lamarl experiment compare --methods rule,prior")
     assert "0.5837 (0.07)" in text  # the paper's LAMARL Avg M1 is printed for reference
-    assert json.loads((tmp_path / "table.json").read_text())["paper_table_i"]["AIRL"]["T"] == [list(x) for x in PAPER_TABLE_I["AIRL"]["T"]]
+    assert json.loads((tmp_path / "table.json").read_text())["paper_table_i"]["AIRL"]["T"] == [
+        list(x) for x in PAPER_TABLE_I["AIRL"]["T"]
+    ]
 
 
 def test_curves_cli_plots_several_runs(tmp_path):
-    from lamarl.learn.train import Trainer, TrainConfig
+    from lamarl.learn.train import TrainConfig, Trainer
 
-    tiny = dict(episodes=4, envs=2, episode_length=10, batch_size=32, updates_per_episode=1, eval_every=2,
-                eval_steps=5, eval_shapes=("O",), buffer_rows=2000)
+    tiny = dict(
+        episodes=4,
+        envs=2,
+        episode_length=10,
+        batch_size=32,
+        updates_per_episode=1,
+        eval_every=2,
+        eval_steps=5,
+        eval_shapes=("O",),
+        buffer_rows=2000,
+    )
     Trainer(TrainConfig(**tiny), tmp_path / "with").run()
     Trainer(TrainConfig(method="no-prior", **tiny), tmp_path / "without").run()
     out = tmp_path / "curves.png"
-    result = CliRunner().invoke(app, ["experiment", "curves", str(tmp_path / "with"), str(tmp_path / "without"),
-                                      "--labels", "prior,no prior", "-o", str(out)])
+    result = CliRunner().invoke(
+        app,
+        [
+            "experiment",
+            "curves",
+            str(tmp_path / "with"),
+            str(tmp_path / "without"),
+            "--labels",
+            "prior,no prior",
+            "-o",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 1000
     bad = CliRunner().invoke(app, ["experiment", "curves", str(tmp_path), "-o", str(out)])

@@ -6,8 +6,8 @@ import math
 
 import pytest
 import torch
-
 from conftest import make_task
+
 from lamarl.controllers import (
     MeanShiftConfig,
     MeanShiftController,
@@ -22,8 +22,9 @@ from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 
 def close(a, b, atol=1e-5):
-    torch.testing.assert_close(torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32),
-                               atol=atol, rtol=0)
+    torch.testing.assert_close(
+        torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32), atol=atol, rtol=0
+    )
 
 
 def rho(d, r=0.4):
@@ -153,7 +154,9 @@ def letter_r_runs():
     """Each controller on letter R, 30 robots, 300 steps, 3 initial states, fixed pose (the paper's protocol)."""
     runs = {}
     for name, make in (("meanshift", MeanShiftController), ("rule", RuleController), ("random", RandomController)):
-        results, rollouts = evaluate_shapes(lambda task: make(), ["R"], AssemblyConfig(), steps=300, seed=0, n_envs=3)
+        results, rollouts = evaluate_shapes(
+            lambda task, make=make: make(), ["R"], AssemblyConfig(), steps=300, seed=0, n_envs=3
+        )
         runs[name] = (results[0], rollouts["R"])
     return runs
 

@@ -12,7 +12,14 @@ from typer.testing import CliRunner
 from lamarl.cli import app
 from lamarl.functions.api import BatchedAPI, RobotAPI, api_names, render_api_section
 from lamarl.functions.bundle import (
-    BundleError, check_bundle, copy_bundle, load_bundle, read_meta, resolve_bundle, sample_snapshots, write_bundle,
+    BundleError,
+    check_bundle,
+    copy_bundle,
+    load_bundle,
+    read_meta,
+    resolve_bundle,
+    sample_snapshots,
+    write_bundle,
 )
 from lamarl.functions.safety import compile_functions
 from lamarl.tasks.assembly import AssemblyTask
@@ -135,8 +142,12 @@ def test_bundle_gives_tensors_for_the_task():
 def test_bundle_files_round_trip_and_errors(tmp_path):
     src = resolve_bundle("paper")
     meta = read_meta(src)
-    out = write_bundle(tmp_path / "b", policy_source=(src / "policy.py").read_text(),
-                       reward_source=(src / "reward.py").read_text(), meta=meta)
+    out = write_bundle(
+        tmp_path / "b",
+        policy_source=(src / "policy.py").read_text(),
+        reward_source=(src / "reward.py").read_text(),
+        meta=meta,
+    )
     assert read_meta(out).key_sub_goals == meta.key_sub_goals
     with pytest.raises(BundleError, match="no function bundle"):
         resolve_bundle(tmp_path / "missing")

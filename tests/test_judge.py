@@ -50,7 +50,9 @@ def test_missing_sub_goal_fails(judge, paper):
 
 def test_inverted_reward_fails(judge, paper):
     policy, reward = paper
-    inverted = reward.replace("return (in_region & no_collision & at_interior)", "return 1.0 - (in_region & no_collision & at_interior)")
+    inverted = reward.replace(
+        "return (in_region & no_collision & at_interior)", "return 1.0 - (in_region & no_collision & at_interior)"
+    )
     verdict = judge.judge_sources(policy, inverted, "batched")
     assert not verdict.passed and verdict.kappa < 0 < KAPPA_MIN
     assert any("Cohen's kappa" in r for r in verdict.reasons)
@@ -87,8 +89,11 @@ def test_flips_change_exactly_one_sub_goal(judge):
     rng = np.random.default_rng(0)
 
     def goals(s):
-        return (bool(s.in_region[0, robot]), bool(reference_logic(s, 2 * r, np.inf)[0, robot] or not s.in_region[0, robot]),
-                bool(reference_logic(s, 0.0, 0.05)[0, robot] or not s.in_region[0, robot]))
+        return (
+            bool(s.in_region[0, robot]),
+            bool(reference_logic(s, 2 * r, np.inf)[0, robot] or not s.in_region[0, robot]),
+            bool(reference_logic(s, 0.0, 0.05)[0, robot] or not s.in_region[0, robot]),
+        )
 
     assert goals(base) == (True, True, True)
     assert goals(flip_region(base, robot, rng))[0] is False

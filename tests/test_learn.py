@@ -18,14 +18,24 @@ from typer.testing import CliRunner
 from lamarl.cli import app
 from lamarl.errors import ConfigError
 from lamarl.learn.buffer import Batch, ReplayBuffer
+from lamarl.learn.config import alpha_at, noise_at, preset_values
 from lamarl.learn.maddpg import MADDPG
 from lamarl.learn.policy_file import PolicyError, load_policy_file
-from lamarl.learn.config import alpha_at, noise_at, preset_values
-from lamarl.learn.train import Trainer, TrainConfig, TrainingError
+from lamarl.learn.train import TrainConfig, Trainer, TrainingError
 
 runner = CliRunner()
-TINY = dict(episodes=4, envs=2, episode_length=10, batch_size=32, updates_per_episode=2, eval_every=4,
-            eval_steps=10, eval_shapes=("R",), buffer_rows=4000, checkpoint_every=2)
+TINY = dict(
+    episodes=4,
+    envs=2,
+    episode_length=10,
+    batch_size=32,
+    updates_per_episode=2,
+    eval_every=4,
+    eval_steps=10,
+    eval_shapes=("R",),
+    buffer_rows=4000,
+    checkpoint_every=2,
+)
 
 
 def tiny(**kw) -> TrainConfig:
@@ -55,7 +65,9 @@ def test_buffer_samples_only_filled_rows():
 def test_prior_regulariser_pulls_the_actor_to_the_prior(precision):
     torch.manual_seed(0)
     n = 256
-    batch = Batch(torch.randn(n, 8), torch.zeros(n, 2), torch.full((n, 2), 0.7), torch.zeros(n), torch.randn(n, 8), torch.zeros(n))
+    batch = Batch(
+        torch.randn(n, 8), torch.zeros(n, 2), torch.full((n, 2), 0.7), torch.zeros(n), torch.randn(n, 8), torch.zeros(n)
+    )
     with_prior = MADDPG(8, alpha=10.0, lr_actor=1e-3, precision=precision)
     gap = lambda m: (m.actor(batch.obs) - batch.prior).pow(2).sum(-1).mean().item()
     before = gap(with_prior)
@@ -144,19 +156,47 @@ def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):
 @pytest.mark.slow
 def test_kill_and_resume_finishes_all_episodes(tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "lamarl", "train", "--episodes", "24", "--envs", "1", "--episode-length", "20",
-           "--batch-size", "32", "--updates-per-episode", "2", "--checkpoint-every", "1", "--eval-every", "100",
-           "--seed", "3", "--out", str(run), "--json"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lamarl",
+        "train",
+        "--episodes",
+        "24",
+        "--envs",
+        "1",
+        "--episode-length",
+        "20",
+        "--batch-size",
+        "32",
+        "--updates-per-episode",
+        "2",
+        "--checkpoint-every",
+        "1",
+        "--eval-every",
+        "100",
+        "--seed",
+        "3",
+        "--out",
+        str(run),
+        "--json",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.time() + 120
     while time.time() < deadline and not (run / "checkpoint.prev.pt").exists():
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    assert (run / "checkpoint.pt").exists() or (run / "checkpoint.prev.pt").exists(), proc.stderr.read().decode()[-2000:]
+    assert (run / "checkpoint.pt").exists() or (run / "checkpoint.prev.pt").exists(), proc.stderr.read().decode()[
+        -2000:
+    ]
     assert not (run / "policy.pt").exists()  # it was really interrupted
-    result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--resume", str(run), "--json"],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-m", "lamarl", "train", "--resume", str(run), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads(result.stdout)
     assert summary["episodes_done"] == 24
@@ -166,16 +206,34 @@ def test_kill_and_resume_finishes_all_episodes(tmp_path):
 
 @pytest.mark.slow
 def test_cli_errors_are_one_line(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--method", "ppo", "--out", str(tmp_path / "x")],
-                            capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "lamarl", "train", "--method", "ppo", "--out", str(tmp_path / "x")],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 2
     assert result.stderr.strip() == "error: unknown method 'ppo'; choose one of lamarl, no-prior, mdr"
-    result = subprocess.run([sys.executable, "-m", "lamarl", "train", "--functions", str(tmp_path / "nope"),
-                             "--out", str(tmp_path / "never")], capture_output=True, text=True)
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lamarl",
+            "train",
+            "--functions",
+            str(tmp_path / "nope"),
+            "--out",
+            str(tmp_path / "never"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 2 and "no function bundle" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "never").exists()  # a refused run leaves no empty run directory behind
-    result = subprocess.run([sys.executable, "-m", "lamarl", "eval", str(tmp_path / "nothing.pt"), "--shapes", "R"],
-                            capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "lamarl", "eval", str(tmp_path / "nothing.pt"), "--shapes", "R"],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 2 and "does not exist" in result.stderr
 
 
@@ -194,13 +252,18 @@ def test_generated_function_failing_at_run_time_stops_cleanly(tmp_path):
     from lamarl.functions.bundle import read_meta, resolve_bundle, write_bundle
 
     src = resolve_bundle("paper")
-    reward = (src / "reward.py").read_text().replace(
-        "    return (in_region & no_collision & at_interior).astype(np.float64)",
-        "    if position.shape[0] == 3:\n        return position[..., 0] / 0.0\n"
-        "    return (in_region & no_collision & at_interior).astype(np.float64)",
+    reward = (
+        (src / "reward.py")
+        .read_text()
+        .replace(
+            "    return (in_region & no_collision & at_interior).astype(np.float64)",
+            "    if position.shape[0] == 3:\n        return position[..., 0] / 0.0\n"
+            "    return (in_region & no_collision & at_interior).astype(np.float64)",
+        )
     )
-    bundle = write_bundle(tmp_path / "fragile", policy_source=(src / "policy.py").read_text(), reward_source=reward,
-                          meta=read_meta(src))
+    bundle = write_bundle(
+        tmp_path / "fragile", policy_source=(src / "policy.py").read_text(), reward_source=reward, meta=read_meta(src)
+    )
     trainer = Trainer(tiny(functions=str(bundle), envs=3), tmp_path / "run")
     with pytest.raises(TrainingError, match="failed at episode"):
         trainer.run()
@@ -215,12 +278,27 @@ def test_shipped_policies_load_and_evaluate(name):
 
 
 def lamarl_cli(*args, timeout=300, **kwargs):
-    return subprocess.run([sys.executable, "-m", "lamarl", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, **kwargs)
+    return subprocess.run(
+        [sys.executable, "-m", "lamarl", *map(str, args)], capture_output=True, text=True, timeout=timeout, **kwargs
+    )
 
 
-TINY_CLI = ["--envs", "1", "--episode-length", "10", "--batch-size", "32", "--updates-per-episode", "1",
-            "--eval-every", "100", "--set", "eval_steps=5", "--set", 'eval_shapes=["O"]']
+TINY_CLI = [
+    "--envs",
+    "1",
+    "--episode-length",
+    "10",
+    "--batch-size",
+    "32",
+    "--updates-per-episode",
+    "1",
+    "--eval-every",
+    "100",
+    "--set",
+    "eval_steps=5",
+    "--set",
+    'eval_shapes=["O"]',
+]
 
 
 def test_official_noise_schedule_and_prior_warmup_are_the_authors():
@@ -253,10 +331,14 @@ def test_presets_are_the_documented_values_and_explicit_fields_win():
 
 
 def test_trainer_applies_the_warmup_weight(tmp_path):
-    trainer = Trainer(tiny(preset="official", episodes=1, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run")
+    trainer = Trainer(
+        tiny(preset="official", episodes=1, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run"
+    )
     trainer.run()
     assert trainer.updates == 5 and trainer.learner.alpha == 0.15  # 5 updates, all inside the warm-up
-    trainer = Trainer(tiny(preset="official", episodes=2, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run2")
+    trainer = Trainer(
+        tiny(preset="official", episodes=2, envs=1, updates_per_episode=5, alpha_warmup_updates=7), tmp_path / "run2"
+    )
     trainer.run()
     assert trainer.updates == 10 and trainer.learner.alpha == 0.015  # updates 7.. use the regular weight
 
@@ -317,9 +399,24 @@ def test_resume_without_checkpoint_restarts_and_resume_truncates_the_logs(tmp_pa
 @pytest.mark.slow
 def test_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
     run = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "lamarl", "train", "--episodes", "100000", *TINY_CLI,
-                             "--checkpoint-every", "100000", "--out", str(run)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "lamarl",
+            "train",
+            "--episodes",
+            "100000",
+            *TINY_CLI,
+            "--checkpoint-every",
+            "100000",
+            "--out",
+            str(run),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not (run / "progress.csv").exists():
         time.sleep(0.2)
@@ -341,8 +438,23 @@ def test_a_log_file_gets_plain_progress_lines(tmp_path):
 
 @pytest.mark.slow
 def test_train_options_for_layout_shapes_and_robots(tmp_path):
-    result = lamarl_cli("train", "--episodes", "1", *TINY_CLI, "--obs-layout", "paper", "--shapes", "L,plus",
-                        "--robots", "12", "--set", "task.function_r_avoid=0.13", "--out", tmp_path / "run", timeout=120)
+    result = lamarl_cli(
+        "train",
+        "--episodes",
+        "1",
+        *TINY_CLI,
+        "--obs-layout",
+        "paper",
+        "--shapes",
+        "L,plus",
+        "--robots",
+        "12",
+        "--set",
+        "task.function_r_avoid=0.13",
+        "--out",
+        tmp_path / "run",
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["obs_layout"] == "paper" and cfg["task"]["obs_layout"] == "paper"
@@ -383,8 +495,9 @@ def meanshift_rlt():
     from lamarl.evaluate import average_row, evaluate_shapes
     from lamarl.tasks.assembly import AssemblyConfig
 
-    results, _ = evaluate_shapes(lambda task: MeanShiftController(), ["R", "L", "T"], AssemblyConfig(max_steps=None),
-                                 steps=300, seed=0, n_envs=2)
+    results, _ = evaluate_shapes(
+        lambda task: MeanShiftController(), ["R", "L", "T"], AssemblyConfig(max_steps=None), steps=300, seed=0, n_envs=2
+    )
     return average_row(results)
 
 
@@ -396,8 +509,9 @@ def test_shipped_policy_quality_floor(name, meanshift_rlt):
     from lamarl.evaluate import average_row
 
     policy = lamarl.load_policy(name)
-    results, _ = lamarl.evaluate_shapes(lambda task: policy, ["R", "L", "T"], policy.task_config, steps=300, seed=0,
-                                        n_envs=2)
+    results, _ = lamarl.evaluate_shapes(
+        lambda task: policy, ["R", "L", "T"], policy.task_config, steps=300, seed=0, n_envs=2
+    )
     avg = average_row(results)
     assert avg.m1_mean >= 0.75 * meanshift_rlt.m1_mean
     assert avg.collisions_per_step_last_100 <= 0.5  # assembled: at most one colliding pair in two steps

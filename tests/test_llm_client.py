@@ -11,7 +11,6 @@ from llm_server import ScriptedServer, delay, raw, status
 
 from lamarl.errors import LamarlError
 from lamarl.llm.client import (
-    Budget,
     BudgetExceeded,
     ChatRequest,
     LLMAuthError,
@@ -20,20 +19,21 @@ from lamarl.llm.client import (
     LLMTimeout,
     LLMUnreachable,
     OpenAICompatibleClient,
-    RecordingClient,
     ReplayMiss,
     RetryPolicy,
     ScriptedClient,
     ScriptExhausted,
-    open_client,
     profile_for,
 )
+from lamarl.llm.recording import Budget, RecordingClient, open_client
 
 FAST = RetryPolicy(max_attempts=3, base_delay_s=0.01, max_delay_s=0.02)
 
 
 def request(text: str = "hi", model: str = "test-model", **kw) -> ChatRequest:
-    return ChatRequest(model=model, messages=({"role": "system", "content": "S"}, {"role": "user", "content": text}), **kw)
+    return ChatRequest(
+        model=model, messages=({"role": "system", "content": "S"}, {"role": "user", "content": text}), **kw
+    )
 
 
 def client(srv: ScriptedServer, model: str = "test-model", **kw) -> OpenAICompatibleClient:
@@ -108,8 +108,15 @@ def test_wrong_key_is_not_retried():
 
 
 def test_refused_request_and_unusable_bodies():
-    with ScriptedServer([status(404, "model not found"), raw("<html>proxy error</html>"), raw('{"choices": []}'),
-                         raw('{"choices": []}'), raw('{"choices": []}')]) as srv:
+    with ScriptedServer(
+        [
+            status(404, "model not found"),
+            raw("<html>proxy error</html>"),
+            raw('{"choices": []}'),
+            raw('{"choices": []}'),
+            raw('{"choices": []}'),
+        ]
+    ) as srv:
         c = client(srv, retry=RetryPolicy(max_attempts=1))
         with pytest.raises(LLMRequestError, match="model not found"):
             c.complete(request())
@@ -171,7 +178,9 @@ def test_budget_caps_requests_and_tokens(tmp_path):
     rec.complete(request("2"))
     with pytest.raises(BudgetExceeded, match="request budget"):
         rec.complete(request("3"))
-    rec = RecordingClient(ScriptedClient(["a" * 400, "b"]), log_path=tmp_path / "log2.jsonl", budget=Budget(max_tokens=50))
+    rec = RecordingClient(
+        ScriptedClient(["a" * 400, "b"]), log_path=tmp_path / "log2.jsonl", budget=Budget(max_tokens=50)
+    )
     rec.complete(request("1"))
     with pytest.raises(BudgetExceeded, match="token budget"):
         rec.complete(request("2"))
@@ -192,8 +201,19 @@ def test_scripted_client():
 def test_cache_key():
     base = request()
     assert base.key() == request(tag="other").key()
-    assert len({base.key(), request(sample=1).key(), request(attempt=1).key(), request(temperature=0.5).key(),
-                request(model="other").key(), request("other").key()}) == 6
+    assert (
+        len(
+            {
+                base.key(),
+                request(sample=1).key(),
+                request(attempt=1).key(),
+                request(temperature=0.5).key(),
+                request(model="other").key(),
+                request("other").key(),
+            }
+        )
+        == 6
+    )
 
 
 def test_open_client(tmp_path):

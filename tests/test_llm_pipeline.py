@@ -19,13 +19,15 @@ from llm_server import (
     review_reply,
     status,
 )
+from pydantic import ValidationError
 from typer.testing import CliRunner
 
+from lamarl.errors import ConfigError
 from lamarl.functions.api import render_api_section
 from lamarl.functions.bundle import check_bundle, read_meta, sample_snapshots
 from lamarl.functions.safety import Limits
 from lamarl.llm import prompts
-from lamarl.llm.client import LLMTimeout, OpenAICompatibleClient, RecordingClient, ReplayMiss, RetryPolicy
+from lamarl.llm.client import LLMTimeout, OpenAICompatibleClient, ReplayMiss, RetryPolicy
 from lamarl.llm.parse import (
     ReplyFormatError,
     as_bool,
@@ -44,10 +46,8 @@ from lamarl.llm.pipeline import (
     generate,
     parse_official_review,
 )
+from lamarl.llm.recording import RecordingClient
 from lamarl.llm.tasks import ASSEMBLY, get_task
-from pydantic import ValidationError
-
-from lamarl.errors import ConfigError
 
 ENTRIES = ("robot_policy", "compute_reward")
 HALLUCINATED = """def robot_policy(robot_id):
@@ -121,7 +121,9 @@ def test_think_and_fences():
     assert strip_think("answer<think>cut off") == "answer"
     blocks = fenced_blocks("a\n```Python title\nx = 1\n```\n~~~json\n{}\n~~~\n```py\nunclosed = 2\n")
     assert [(b.lang, b.body.strip(), b.closed) for b in blocks] == [
-        ("python", "x = 1", True), ("json", "{}", True), ("py", "unclosed = 2", False)
+        ("python", "x = 1", True),
+        ("json", "{}", True),
+        ("py", "unclosed = 2", False),
     ]
 
 
@@ -149,7 +151,9 @@ def test_split_functions_keeps_helpers_and_last_definition():
     assert "compute_reward" not in parts["robot_policy"] and "return helper(i)" in parts["robot_policy"]
     assert "return 0" not in parts["robot_policy"] and "GAIN = 2.0" in parts["robot_policy"]
     assert "robot_policy" not in parts["compute_reward"] and "def helper" in parts["compute_reward"]
-    stubbed = drop_stubs('def is_within_target_region(i):\n    """stub"""\n\ndef f():\n    return 1\n', ["is_within_target_region"])
+    stubbed = drop_stubs(
+        'def is_within_target_region(i):\n    """stub"""\n\ndef f():\n    return 1\n', ["is_within_target_region"]
+    )
     assert "is_within_target_region" not in stubbed and "def f" in stubbed
 
 
@@ -174,14 +178,17 @@ def test_good_replies_give_a_valid_bundle_and_replay_reproduces_it(tmp_path, che
     meta = read_meta(out)
     assert meta.mode == "robot" and meta.key_sub_goals[0] == "within the target region"
     prov = meta.provenance
-    assert prov["model"] == "test-model" and prov["protocol"] == "stages" and prov["review_verdict"]["policy_ok"] is True
+    assert (
+        prov["model"] == "test-model" and prov["protocol"] == "stages" and prov["review_verdict"]["policy_ok"] is True
+    )
     assert prov["ablation"] == {"no_cot": False, "no_api": False} and len(prov["prompt_hash"]) == 64
     assert prov["prompt_parts"]["api.robot"] == prompts.api_part("robot").version
     assert "<think>" not in (out / "policy.py").read_text()
     assert [e["tag"] for e in events(out / "llm" / "requests.jsonl")] == ["analysis.0", "generation.0", "review.0"]
     assert "Now write the functions" in last_user(srv, 1)
-    replay = RecordingClient(None, log_path=tmp_path / "replay.jsonl", cache_dir=out / "llm" / "cache", mode="replay",
-                             model="test-model")
+    replay = RecordingClient(
+        None, log_path=tmp_path / "replay.jsonl", cache_dir=out / "llm" / "cache", mode="replay", model="test-model"
+    )
     again = generate(replay, ASSEMBLY, tmp_path / "again", checker=checker)
     assert again.ok and again.prompt_hash == result.prompt_hash
     for name in ("policy.py", "reward.py"):
@@ -194,8 +201,10 @@ def test_good_replies_give_a_valid_bundle_and_replay_reproduces_it(tmp_path, che
     "bad_reply, feedback",
     [
         ("I would rather describe the idea in words.", "contains no Python code"),
-        ("```python\ndef policy(robot_id):\n    return np.zeros(2)\n\ndef reward(robot_id):\n    return 0\n```",
-         "does not define robot_policy, compute_reward"),
+        (
+            "```python\ndef policy(robot_id):\n    return np.zeros(2)\n\ndef reward(robot_id):\n    return 0\n```",
+            "does not define robot_policy, compute_reward",
+        ),
         ("```python\ndef robot_policy(robot_id)\n    return np.zeros(2)\n```", "does not parse"),
         (code_reply(policy=HALLUCINATED), "get_swarm_centroid"),
         (code_reply(reward=HOSTILE), "UnsafeCode"),
@@ -225,8 +234,15 @@ def test_malformed_analysis_json_is_sent_back(tmp_path, checker):
 
 def test_a_false_review_is_acted_on(tmp_path, checker):
     fixed = paper_sources()[1].replace("no_collision = True", "no_collision = True  # checked below")
-    with ScriptedServer([analysis_reply(), code_reply(), review_reply(reward_ok=False, issue="no collision check"),
-                         code_reply(reward=fixed), '{"policy_ok": "true", "reward_ok": "true"}']) as srv:
+    with ScriptedServer(
+        [
+            analysis_reply(),
+            code_reply(),
+            review_reply(reward_ok=False, issue="no collision check"),
+            code_reply(reward=fixed),
+            '{"policy_ok": "true", "reward_ok": "true"}',
+        ]
+    ) as srv:
         result, out = run(srv, tmp_path, checker)
     assert result.ok and result.rounds == 2
     repair = last_user(srv, 3)
@@ -255,7 +271,9 @@ def test_no_cot_skips_analysis_and_reads_the_plan(tmp_path, checker):
 
 
 def test_rate_limit_then_success_and_timeout(tmp_path, checker):
-    with ScriptedServer([status(429, retry_after=0.01), analysis_reply(), status(503), code_reply(), review_reply()]) as srv:
+    with ScriptedServer(
+        [status(429, retry_after=0.01), analysis_reply(), status(503), code_reply(), review_reply()]
+    ) as srv:
         result, out = run(srv, tmp_path, checker)
     assert result.ok and len(srv.requests) == 5
     with ScriptedServer([analysis_reply()] + [delay(1.0, "late")] * 2) as srv:
@@ -280,12 +298,16 @@ def test_human_review(tmp_path, checker):
     opts = GenerationOptions(review="human")
     good = [analysis_reply(), code_reply(), review_reply(policy_ok=False)]
     with ScriptedServer(good) as srv:
-        result, _ = run(srv, tmp_path, checker, opts, human=Reviewer(HumanDecision("reject", comment="not today")), name="r")
+        result, _ = run(
+            srv, tmp_path, checker, opts, human=Reviewer(HumanDecision("reject", comment="not today")), name="r"
+        )
     assert not result.ok and "not today" in result.failure
     policy, reward = paper_sources()
     edited = policy.replace("2.0 * offset / distance", "1.5 * offset / distance")
-    human = Reviewer(HumanDecision("edit", policy_source="def robot_policy(robot_id):\n    return nope\n"),
-                     HumanDecision("edit", policy_source=edited))
+    human = Reviewer(
+        HumanDecision("edit", policy_source="def robot_policy(robot_id):\n    return nope\n"),
+        HumanDecision("edit", policy_source=edited),
+    )
     with ScriptedServer(good) as srv:
         result, out = run(srv, tmp_path, checker, opts, human=human, name="e")
     assert result.ok and "1.5 * offset" in (out / "policy.py").read_text()
@@ -338,6 +360,19 @@ def test_generate_command(tmp_path):
     res = CliRunner().invoke(app, ["generate", "--replay", "--model", "other-model", "-o", str(out)])
     assert isinstance(res.exception, ReplayMiss)
     with ScriptedServer(["no code"] * 3) as srv:
-        res = CliRunner().invoke(app, ["generate", "--base-url", srv.url, "--model", "m", "-o", str(tmp_path / "f"),
-                                       "--no-cot", "--max-repairs", "1"])
+        res = CliRunner().invoke(
+            app,
+            [
+                "generate",
+                "--base-url",
+                srv.url,
+                "--model",
+                "m",
+                "-o",
+                str(tmp_path / "f"),
+                "--no-cot",
+                "--max-repairs",
+                "1",
+            ],
+        )
     assert isinstance(res.exception, GenerationFailed) and "no acceptable functions" in str(res.exception)

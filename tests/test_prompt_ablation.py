@@ -13,14 +13,17 @@ from llm_server import ScriptedServer, official_reply, official_review_reply, pa
 from typer.testing import CliRunner
 
 from lamarl.errors import ConfigError
-from lamarl.functions.bundle import sample_snapshots
-from lamarl.functions.safety import Limits
-from lamarl.llm.client import BudgetExceeded, Budget, OpenAICompatibleClient, RecordingClient, RetryPolicy
-from lamarl.functions.judge import Judge, JudgeConfig
-from lamarl.llm.pipeline import SandboxChecker
 from lamarl.experiments.prompt_ablation import AblationConfig, run_prompt_ablation, wilson_interval
+from lamarl.functions.bundle import sample_snapshots
+from lamarl.functions.judge import Judge, JudgeConfig
+from lamarl.functions.safety import Limits
+from lamarl.llm.client import BudgetExceeded, OpenAICompatibleClient, RetryPolicy
+from lamarl.llm.pipeline import SandboxChecker
+from lamarl.llm.recording import Budget, RecordingClient
 
-NO_COLLISION_CHECK = paper_sources()[1].replace("if in_region and no_collision and at_interior", "if in_region and at_interior")
+NO_COLLISION_CHECK = paper_sources()[1].replace(
+    "if in_region and no_collision and at_interior", "if in_region and at_interior"
+)
 HALLUCINATED = "def robot_policy(robot_id):\n    return np.clip(get_swarm_centroid(robot_id), -1.0, 1.0)\n"
 
 
@@ -52,9 +55,19 @@ CONFIG = AblationConfig(model="test-model", trials=2, concurrency=4, max_repairs
 
 
 def recorder(out, url=None, mode="cache", cache=None, **budget):
-    inner = None if url is None else OpenAICompatibleClient("test-model", base_url=url, timeout_s=5, retry=RetryPolicy(base_delay_s=0.01))
-    return RecordingClient(inner, log_path=out / "llm" / "requests.jsonl", cache_dir=cache or out / "llm" / "cache",
-                           mode=mode, budget=Budget(**budget), model="test-model")
+    inner = (
+        None
+        if url is None
+        else OpenAICompatibleClient("test-model", base_url=url, timeout_s=5, retry=RetryPolicy(base_delay_s=0.01))
+    )
+    return RecordingClient(
+        inner,
+        log_path=out / "llm" / "requests.jsonl",
+        cache_dir=cache or out / "llm" / "cache",
+        mode=mode,
+        budget=Budget(**budget),
+        model="test-model",
+    )
 
 
 @pytest.mark.slow
@@ -86,8 +99,13 @@ def test_ablation_table_resume_and_replay(tmp_path, judge, checker):
         assert len(srv.requests) == sent and resumed.to_dict()["rows"] == report.to_dict()["rows"]
 
     replayed_dir = tmp_path / "replayed"
-    replayed = run_prompt_ablation(recorder(replayed_dir, mode="replay", cache=out / "llm" / "cache"), replayed_dir,
-                                   CONFIG, judge=judge, checker=checker)
+    replayed = run_prompt_ablation(
+        recorder(replayed_dir, mode="replay", cache=out / "llm" / "cache"),
+        replayed_dir,
+        CONFIG,
+        judge=judge,
+        checker=checker,
+    )
     assert replayed.to_dict()["rows"] == report.to_dict()["rows"]
     with pytest.raises(ConfigError, match="another --out"):
         run_prompt_ablation(recorder(out, mode="replay"), out, AblationConfig(model="other", trials=2), judge=judge)
@@ -130,8 +148,25 @@ def test_prompt_ablation_command(tmp_path):
     app = typer.Typer()
     register(app)
     out = tmp_path / "cli"
-    args = ["experiment", "prompt-ablation", "--model", "test-model", "--trials", "1", "--conditions", "full,no_api",
-            "--max-repairs", "0", "--price-prompt", "1.0", "--price-completion", "2.0", "-o", str(out), "--json"]
+    args = [
+        "experiment",
+        "prompt-ablation",
+        "--model",
+        "test-model",
+        "--trials",
+        "1",
+        "--conditions",
+        "full,no_api",
+        "--max-repairs",
+        "0",
+        "--price-prompt",
+        "1.0",
+        "--price-completion",
+        "2.0",
+        "-o",
+        str(out),
+        "--json",
+    ]
     with ScriptedServer(responder=responder) as srv:
         res = CliRunner().invoke(app, args + ["--base-url", srv.url])
     assert res.exit_code == 0, res.output

@@ -44,8 +44,11 @@ def main() -> None:
     ax = axes[-1]
     steps = [a["steps"] * a["n_envs"] for a in avg]
     left = [0.0] * len(avg)
-    for key, colour in (("collisions_entry", "tab:orange"), ("collisions_edge", "tab:red"),
-                        ("collisions_interior", "tab:purple")):
+    for key, colour in (
+        ("collisions_entry", "tab:orange"),
+        ("collisions_edge", "tab:red"),
+        ("collisions_interior", "tab:purple"),
+    ):
         values = [a[key] / s for a, s in zip(avg, steps)]
         ax.barh(labels, values, left=left, color=colour, label=key.split("_")[1])
         left = [x + v for x, v in zip(left, values)]

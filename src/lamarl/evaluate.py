@@ -18,8 +18,9 @@ neighbours), ``interior`` otherwise.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Iterable, Literal
+from typing import Literal
 
 import torch
 
@@ -99,7 +100,10 @@ def collision_places(state: StateView, rim: torch.Tensor) -> torch.Tensor:
 
 
 def rollout(
-    task: AssemblyTask, controller: Controller, steps: int, record: bool = False,
+    task: AssemblyTask,
+    controller: Controller,
+    steps: int,
+    record: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> Rollout:
     """Run ``steps`` steps from the task's current state, recording metrics after every step."""
@@ -182,10 +186,24 @@ def summarize(name: str, run: Rollout, select: torch.Tensor | None = None) -> Sh
     )
 
 
-_AVERAGED = ("m1_mean", "m1_std", "m2_mean", "m2_std", "m2_official_mean", "m2_official_std", "collisions",
-             "collision_steps", "collisions_per_step", "collisions_per_step_last_100", "m1_last_100",
-             "m2_last_100", "collisions_entry",
-             "collisions_edge", "collisions_interior", "mean_reward")
+_AVERAGED = (
+    "m1_mean",
+    "m1_std",
+    "m2_mean",
+    "m2_std",
+    "m2_official_mean",
+    "m2_official_std",
+    "collisions",
+    "collision_steps",
+    "collisions_per_step",
+    "collisions_per_step_last_100",
+    "m1_last_100",
+    "m2_last_100",
+    "collisions_entry",
+    "collisions_edge",
+    "collisions_interior",
+    "mean_reward",
+)
 
 
 def average_row(results: list[ShapeResult]) -> ShapeResult:
@@ -222,8 +240,13 @@ class _Setup:
     reward_fn: Callable[[AssemblyTask], torch.Tensor] | None
     record: bool
 
-    def run(self, shapes: tuple[str, ...], switch_every: int | None, steps: int,
-            progress: Callable[[int], None] | None = None) -> tuple[AssemblyTask, Rollout]:
+    def run(
+        self,
+        shapes: tuple[str, ...],
+        switch_every: int | None,
+        steps: int,
+        progress: Callable[[int], None] | None = None,
+    ) -> tuple[AssemblyTask, Rollout]:
         """A task on ``shapes`` from the seeded random start, its first shape at the fixed evaluation pose
         (no rotation, centred), rolled out for ``steps`` steps."""
         cfg = self.config.model_copy(update={"shapes": shapes, "switch_every": switch_every, "max_steps": None})

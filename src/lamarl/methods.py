@@ -15,8 +15,8 @@ factories import their modules lazily, so this table stays importable from every
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 from lamarl.errors import ConfigError
 

@@ -19,13 +19,24 @@ def provenance() -> dict:
 
     command = " ".join(["lamarl", *sys.argv[1:]]) if Path(sys.argv[0]).name in ("lamarl", "__main__.py") else None
     try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=HERE, capture_output=True, text=True,
-            timeout=5, check=True,
-        ).stdout.strip() or None
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"],
+                cwd=HERE,
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=True,
+            ).stdout.strip()
+            or None
+        )
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=HERE,
-            capture_output=True, text=True, timeout=5, check=True,
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=HERE,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
         ).stdout.strip()
         if commit and dirty:
             commit += "+dirty"
@@ -38,5 +49,7 @@ def machine() -> str:
     """One line describing the machine and the torch build, e.g. for the head of a results table."""
     import torch
 
-    return (f"{platform.machine()} CPU, {os.cpu_count()} cores, {platform.python_implementation()} "
-            f"{platform.python_version()}, torch {torch.__version__}, {torch.get_num_threads()} torch thread(s)")
+    return (
+        f"{platform.machine()} CPU, {os.cpu_count()} cores, {platform.python_implementation()} "
+        f"{platform.python_version()}, torch {torch.__version__}, {torch.get_num_threads()} torch thread(s)"
+    )

@@ -173,9 +173,7 @@ def region_from_mask(
     return Region(name=name, cells=pts * l_cell, l_cell=l_cell, grid=grid)
 
 
-def region_from_polygon(
-    vertices, name: str = "polygon", *, resolution_px: int = 800, **discretise
-) -> Region:
+def region_from_polygon(vertices, name: str = "polygon", *, resolution_px: int = 800, **discretise) -> Region:
     """A shape from polygon vertices ``[(x, y), ...]`` (any units, y up), rasterised then discretised."""
     from PIL import Image, ImageDraw
 

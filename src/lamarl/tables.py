@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 
 def markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -17,6 +17,8 @@ def result_rows(results: Sequence, show_reward: bool = False) -> tuple[list[str]
     from lamarl.evaluate import COLUMNS
 
     header = ["shape", *COLUMNS, *(("mean reward",) if show_reward else ())]
-    rows = [[r.shape, *(cell(r) for cell in COLUMNS.values()), *((f"{r.mean_reward:.3f}",) if show_reward else ())]
-            for r in results]
+    rows = [
+        [r.shape, *(cell(r) for cell in COLUMNS.values()), *((f"{r.mean_reward:.3f}",) if show_reward else ())]
+        for r in results
+    ]
     return header, rows

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import matplotlib
 
@@ -19,12 +19,18 @@ def _draw_cells(ax, cells: np.ndarray, l_cell: float) -> None:
     """Grey squares at the cell centres (axis-aligned: evaluation poses are unrotated)."""
     h = l_cell / 2
     corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
-    ax.add_collection(PolyCollection(cells[:, None, :] + corners, facecolors="#d9d9d9", edgecolors="white", linewidths=0.3))
+    ax.add_collection(
+        PolyCollection(cells[:, None, :] + corners, facecolors="#d9d9d9", edgecolors="white", linewidths=0.3)
+    )
 
 
 def _draw_disks(ax, centres: np.ndarray, radius: float, **style) -> None:
     d = np.full(len(centres), 2 * radius)
-    ax.add_collection(EllipseCollection(d, d, np.zeros(len(centres)), units="xy", offsets=centres, offset_transform=ax.transData, **style))
+    ax.add_collection(
+        EllipseCollection(
+            d, d, np.zeros(len(centres)), units="xy", offsets=centres, offset_transform=ax.transData, **style
+        )
+    )
 
 
 def render_region(region, path: str | Path, r_avoid: float | None = None, n_robots: int | None = None) -> Path:
@@ -139,7 +145,9 @@ def animate(
     return path
 
 
-def plot_curves(xs: Sequence[float], panels: dict[str, dict[str, Sequence[float]]], path: str | Path, xlabel: str) -> Path:
+def plot_curves(
+    xs: Sequence[float], panels: dict[str, dict[str, Sequence[float]]], path: str | Path, xlabel: str
+) -> Path:
     """Learning curves: one panel per metric (its title is the y label), one line per series."""
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.2), dpi=110, squeeze=False)
     for ax, (ylabel, series) in zip(axes[0], panels.items()):
@@ -153,8 +161,17 @@ def plot_curves(xs: Sequence[float], panels: dict[str, dict[str, Sequence[float]
     return _save(fig, path)
 
 
-def write_media(runs, steps: int, r_avoid: float, *, png: Path | None, gif: Path | None, mp4: Path | None,
-                title: str, fps: float = 15) -> list[str]:
+def write_media(
+    runs,
+    steps: int,
+    r_avoid: float,
+    *,
+    png: Path | None,
+    gif: Path | None,
+    mp4: Path | None,
+    title: str,
+    fps: float = 15,
+) -> list[str]:
     """Trajectory panels (one per shape) and an animation of env 0 of the rollouts that made the table.
 
     ``runs``: ``[(rollout, regions)]``, one rollout per shape (per-shape protocol, the animation shows the
@@ -172,10 +189,13 @@ def write_media(runs, steps: int, r_avoid: float, *, png: Path | None, gif: Path
         offset += p.shape[0]
     written = []
     if png:
-        written.append(str(plot_trajectories(np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, title=title)))
+        written.append(
+            str(plot_trajectories(np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, title=title))
+        )
     for video in (gif, mp4):
         if video:
             f = frames[0]
-            written.append(str(animate(pos[0], [r.cells for r in f], [r.l_cell for r in f], video, r_avoid,
-                                       title=title, fps=fps)))
+            written.append(
+                str(animate(pos[0], [r.cells for r in f], [r.l_cell for r in f], video, r_avoid, title=title, fps=fps))
+            )
     return written

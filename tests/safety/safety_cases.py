@@ -43,7 +43,7 @@ def compute_reward(robot_id):
             return 0
     return 1
 '''
-BATCHED_POLICY = '''
+BATCHED_POLICY = """
 GAIN_TARGET = 2.0
 GAIN_AVOID = 3.0
 
@@ -58,15 +58,15 @@ def robot_policy():
     push = np.where(close, (2 * r_avoid - dist) / np.maximum(dist, 1e-9), 0.0)
     force = force + GAIN_AVOID * (push[..., None] * d).sum(axis=2)
     return np.clip(force, -1, 1)
-'''
-BATCHED_REWARD = '''
+"""
+BATCHED_REWARD = """
 def compute_reward():
     p, _ = get_robot_position_and_velocity()
     npos, _, mask = get_neighbor_position_and_velocity()
     dist = np.linalg.norm(p[:, :, None, :] - npos, axis=-1)
     collide = (mask & (dist < 2 * r_avoid)).any(axis=-1)
     return (is_within_target_region() & ~collide).astype(float)
-'''
+"""
 GOOD = {"robot": (ROBOT_POLICY, ROBOT_REWARD), "batched": (BATCHED_POLICY, BATCHED_REWARD)}
 
 
@@ -86,10 +86,18 @@ def crowded_snapshot() -> Snapshot:
     mask = ids >= 0
     cells = np.zeros((1, 3, 1, 2))
     return Snapshot(
-        position=pos, velocity=np.zeros_like(pos), neighbor_ids=ids, neighbor_mask=mask, target_cell=pos.copy(),
-        in_region=np.ones((1, 3), bool), cell_pos=cells, cell_mask=np.zeros((1, 3, 1), bool),
-        l_cell=np.array([0.05]), r_avoid=0.1, r_sense=0.4,
-    )  # fmt: skip
+        position=pos,
+        velocity=np.zeros_like(pos),
+        neighbor_ids=ids,
+        neighbor_mask=mask,
+        target_cell=pos.copy(),
+        in_region=np.ones((1, 3), bool),
+        cell_pos=cells,
+        cell_mask=np.zeros((1, 3, 1), bool),
+        l_cell=np.array([0.05]),
+        r_avoid=0.1,
+        r_sense=0.4,
+    )
 
 
 def children_of_me() -> list[int]:

@@ -18,10 +18,22 @@ from lamarl.functions.safety.oslayers import SRC_ROOT
 
 def probe_child(code: str, limits: Limits = Limits(), *, seccomp: bool = True) -> dict:
     """Run ``code`` (it sets ``result`` to JSON-able data) in a sandboxed child; its layers, result, error."""
-    run = run_child({"probe": code, "seccomp": seccomp}, limits, output_cap=1 << 20,
-                    entry="sandbox_probe:probe_main", path=(SRC_ROOT, str(Path(__file__).parent)))  # fmt: skip
-    report = {"layers": [], "notes": [], "result": None, "error": None, "returncode": run.returncode,
-              "timed_out": run.timed_out, "stderr": run.stderr}  # fmt: skip
+    run = run_child(
+        {"probe": code, "seccomp": seccomp},
+        limits,
+        output_cap=1 << 20,
+        entry="sandbox_probe:probe_main",
+        path=(SRC_ROOT, str(Path(__file__).parent)),
+    )
+    report = {
+        "layers": [],
+        "notes": [],
+        "result": None,
+        "error": None,
+        "returncode": run.returncode,
+        "timed_out": run.timed_out,
+        "stderr": run.stderr,
+    }
     for kind, body in run.frames:
         obj = json.loads(body)
         if kind == b"L":

@@ -45,8 +45,16 @@ def test_good_pair_passes_in_child_and_in_process(mode, snapshots):
     report = check_functions(policy_src, reward_src, mode, snapshots)
     assert isinstance(report, CheckReport)
     assert report.ok, report.errors
-    for layer in ("ast-allowlist", "minimal-namespace", "child-process", "no-env-secrets", "wall-kill",
-                  "rlimit-cpu", "rlimit-as", "rlimit-fsize"):  # fmt: skip
+    for layer in (
+        "ast-allowlist",
+        "minimal-namespace",
+        "child-process",
+        "no-env-secrets",
+        "wall-kill",
+        "rlimit-cpu",
+        "rlimit-as",
+        "rlimit-fsize",
+    ):
         assert layer in report.layers
     assert report.reward_stats["n_robot_states"] == sum(s.n_envs * s.n_robots for s in snapshots)
     assert 0.0 <= report.reward_stats["fraction_ones"] <= 1.0

@@ -125,9 +125,11 @@ def test_generated_code_cannot_mutate_the_snapshot(snapshots):
 def test_training_path_loads_no_os_layers():
     # a fresh interpreter: loading the training path leaves the child, the OS layers and subprocess out
     # (ctypes cannot be checked this way, numpy itself imports it: see the static test below)
-    code = ("import json, sys; from lamarl.functions.safety import compile_functions; "
-            "print(json.dumps([sorted(m for m in sys.modules if m.startswith('lamarl.functions.safety')), "
-            "'subprocess' in sys.modules]))")  # fmt: skip
+    code = (
+        "import json, sys; from lamarl.functions.safety import compile_functions; "
+        "print(json.dumps([sorted(m for m in sys.modules if m.startswith('lamarl.functions.safety')), "
+        "'subprocess' in sys.modules]))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     loaded, has_subprocess = json.loads(out)
     assert loaded == sorted(["lamarl.functions.safety"] + [f"lamarl.functions.safety.{m}" for m in TRAINING_PATH[1:]])

@@ -181,10 +181,14 @@ result = out
 
 def test_memory_limit_in_child(snapshots):
     source = "def compute_reward():\n    x = np.ones((8000, 8000))\n    return np.zeros((x.shape[0] * 0 + 2, 30))\n"
-    tight = check_functions(None, source, "batched", snapshots[:1], Limits(wall_seconds=5, cpu_seconds=4, memory_mb=400))
+    tight = check_functions(
+        None, source, "batched", snapshots[:1], Limits(wall_seconds=5, cpu_seconds=4, memory_mb=400)
+    )
     assert isinstance(tight.errors[0], ResourceLimit)  # 512 MB array > 400 MB address space
     assert tight.errors[0].line == 2
-    roomy = check_functions(None, source, "batched", snapshots[:1], Limits(wall_seconds=5, cpu_seconds=4, memory_mb=2048))
+    roomy = check_functions(
+        None, source, "batched", snapshots[:1], Limits(wall_seconds=5, cpu_seconds=4, memory_mb=2048)
+    )
     assert roomy.ok, roomy.errors
 
 

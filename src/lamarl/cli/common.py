@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import json
 import sys
-from datetime import datetime
-from pathlib import Path
-from typing import Optional
 
 import torch
 import typer

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -15,7 +14,7 @@ from lamarl.tables import markdown, result_rows
 
 
 def demo(
-    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__demo__<seed>__<time>)"),
+    out: Path | None = typer.Option(None, "--out", help="run directory (default runs/assembly__demo__<seed>__<time>)"),
     seed: int = SeedOpt,
     steps: int = typer.Option(200, "--steps", min=1, help="steps per shape"),
     json_out: bool = JsonOpt,
@@ -45,9 +44,15 @@ def demo(
     for name, (make, config) in methods.items():
         stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")
         results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
-        doc["media"] += write_media([(run, task.regions)], steps, config.r_avoid,
-                                    png=directory / f"{name}_trajectories.png", gif=directory / f"{name}.gif",
-                                    mp4=None, title=name)
+        doc["media"] += write_media(
+            [(run, task.regions)],
+            steps,
+            config.r_avoid,
+            png=directory / f"{name}_trajectories.png",
+            gif=directory / f"{name}.gif",
+            mp4=None,
+            title=name,
+        )
         doc["methods"][name] = [r.to_dict() for r in results]
         report.append(f"## {name}\n\n{markdown(*result_rows(results))}")
         console.print(results_table(name, results))

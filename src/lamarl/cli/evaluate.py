@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -15,17 +14,23 @@ from lamarl.methods import CONTROLLERS, choices
 
 
 def evaluate(
-    policy: Optional[str] = typer.Argument(None, help="run directory, policy file, 'shipped' or 'shipped-authors'"),
-    controller: Optional[str] = typer.Option(None, "--controller", help=f"evaluate a controller instead: {choices(CONTROLLERS)}"),
-    functions: Optional[str] = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
+    policy: str | None = typer.Argument(None, help="run directory, policy file, 'shipped' or 'shipped-authors'"),
+    controller: str | None = typer.Option(
+        None, "--controller", help=f"evaluate a controller instead: {choices(CONTROLLERS)}"
+    ),
+    functions: str | None = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
     shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands; image files allowed"),
-    protocol: str = typer.Option("per-shape", "--protocol", help="per-shape (each shape from a seeded random start) | sequential (one swarm assembles the shapes in turn, Table I / Fig. 5)"),
+    protocol: str = typer.Option(
+        "per-shape",
+        "--protocol",
+        help="per-shape (each shape from a seeded random start) | sequential (one swarm assembles the shapes in turn, Table I / Fig. 5)",
+    ),
     steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
     seed: int = SeedOpt,
     envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
-    robots: Optional[int] = typer.Option(None, "--robots", min=1, help="swarm size (default: the policy's, or 30)"),
-    png: Optional[Path] = typer.Option(None, "--png", help="trajectory panels of the table's rollouts (env 0)"),
-    gif: Optional[Path] = typer.Option(None, "--gif", help="animation (env 0): the first shape, or the whole sequence"),
+    robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size (default: the policy's, or 30)"),
+    png: Path | None = typer.Option(None, "--png", help="trajectory panels of the table's rollouts (env 0)"),
+    gif: Path | None = typer.Option(None, "--gif", help="animation (env 0): the first shape, or the whole sequence"),
     fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second"),
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
@@ -56,29 +61,60 @@ def evaluate(
     check_shapes(names, task_cfg)
     record = bool(png or gif)
     reward_fn = bundle.reward if bundle is not None else None
-    with Progress(TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=stderr) as bar:
+    with Progress(
+        TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=stderr
+    ) as bar:
         if protocol == "per-shape":
             job = bar.add_task("eval", total=len(names))
             results, by_shape = evaluate_shapes(
-                make, names, task_cfg, steps=steps, seed=seed, n_envs=envs, device=device, reward_fn=reward_fn,
-                record=record, progress=lambda _: bar.advance(job),
+                make,
+                names,
+                task_cfg,
+                steps=steps,
+                seed=seed,
+                n_envs=envs,
+                device=device,
+                reward_fn=reward_fn,
+                record=record,
+                progress=lambda _: bar.advance(job),
             )
             runs = [(by_shape[r.shape], [_region(n, task_cfg)]) for r, n in zip(results, names)]
         else:
             job = bar.add_task("eval", total=len(names) * steps)
             results, run, task = evaluate_sequence(
-                make, names, task_cfg, steps_per_shape=steps, seed=seed, n_envs=envs, device=device,
-                reward_fn=reward_fn, record=record, progress=lambda n: bar.advance(job, n),
+                make,
+                names,
+                task_cfg,
+                steps_per_shape=steps,
+                seed=seed,
+                n_envs=envs,
+                device=device,
+                reward_fn=reward_fn,
+                record=record,
+                progress=lambda n: bar.advance(job, n),
             )
             runs = [(run, task.regions)]
     rows = results + ([average_row(results)] if len(results) > 1 else [])
-    media = write_media(runs, steps, task_cfg.r_avoid, png=png, gif=gif, mp4=None, title=name, fps=fps) if record else []
+    media = (
+        write_media(runs, steps, task_cfg.r_avoid, png=png, gif=gif, mp4=None, title=name, fps=fps) if record else []
+    )
     if json_out:
-        emit_json({"method": name, "protocol": protocol, "steps": steps, "seed": seed, "envs": envs,
-                   "robots": task_cfg.n_robots, "results": [r.to_dict() for r in rows], "media": media})
+        emit_json(
+            {
+                "method": name,
+                "protocol": protocol,
+                "steps": steps,
+                "seed": seed,
+                "envs": envs,
+                "robots": task_cfg.n_robots,
+                "results": [r.to_dict() for r in rows],
+                "media": media,
+            }
+        )
         return
-    Console().print(results_table(f"{name}: {protocol}, {steps} steps per shape, seed {seed}", rows,
-                                  show_reward=bundle is not None))
+    Console().print(
+        results_table(f"{name}: {protocol}, {steps} steps per shape, seed {seed}", rows, show_reward=bundle is not None)
+    )
     for m in media:
         Console().print(f"wrote {m}")
 

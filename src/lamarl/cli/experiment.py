@@ -3,40 +3,49 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
+from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
 from lamarl.errors import ConfigError
 from lamarl.runs import default_run_dir
-from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
 
-experiment_app = typer.Typer(help="The paper's experiments (compare: Table I; prompt-ablation: Table II).", no_args_is_help=True)
+experiment_app = typer.Typer(
+    help="The paper's experiments (compare: Table I; prompt-ablation: Table II).", no_args_is_help=True
+)
 
 
 @experiment_app.command("prompt-ablation")
 def prompt_ablation(
-    model: Optional[str] = ModelOpt,
-    base_url: Optional[str] = BaseUrlOpt,
+    model: str | None = ModelOpt,
+    base_url: str | None = BaseUrlOpt,
     trials: int = typer.Option(200, "--trials", min=1, help="trials per condition"),
     concurrency: int = typer.Option(8, "--concurrency", min=1, max=64, help="generations in flight"),
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="run directory (default runs/assembly__prompt-ablation__<time>); rerun to resume"),
-    protocol: str = typer.Option("official", "--protocol", help="official (as the paper ran it) | stages (with repairs)"),
+    out: Path | None = typer.Option(
+        None, "-o", "--out", help="run directory (default runs/assembly__prompt-ablation__<time>); rerun to resume"
+    ),
+    protocol: str = typer.Option(
+        "official", "--protocol", help="official (as the paper ran it) | stages (with repairs)"
+    ),
     max_repairs: int = typer.Option(2, "--max-repairs", min=0, max=10),
     conditions: str = typer.Option("full,no_api,no_cot,no_api_no_cot", "--conditions", help="comma-separated subset"),
-    temperature: Optional[float] = typer.Option(None, "--temperature"),
-    price_prompt: Optional[float] = typer.Option(None, "--price-prompt", help="USD per million prompt tokens (cost column)"),
-    price_completion: Optional[float] = typer.Option(None, "--price-completion", help="USD per million completion tokens"),
+    temperature: float | None = typer.Option(None, "--temperature"),
+    price_prompt: float | None = typer.Option(
+        None, "--price-prompt", help="USD per million prompt tokens (cost column)"
+    ),
+    price_completion: float | None = typer.Option(None, "--price-completion", help="USD per million completion tokens"),
     replay: bool = ReplayOpt,
-    cache_dir: Optional[Path] = CacheDirOpt,
+    cache_dir: Path | None = CacheDirOpt,
     timeout: float = TimeoutOpt,
-    max_requests: Optional[int] = typer.Option(None, "--max-requests", min=1, help="budget of live requests (default: the run's upper bound)"),
+    max_requests: int | None = typer.Option(
+        None, "--max-requests", min=1, help="budget of live requests (default: the run's upper bound)"
+    ),
     json_out: bool = JsonOpt,
 ) -> None:
     """Success rate of function generation with and without CoT / basic APIs, judged automatically."""
     from lamarl.experiments.prompt_ablation import AblationConfig, run_prompt_ablation
-    from lamarl.llm.client import open_client
+    from lamarl.llm.recording import open_client
 
     config = AblationConfig(
         model=model or "",
@@ -74,15 +83,22 @@ def prompt_ablation(
 
 @experiment_app.command("compare")
 def compare_methods(
-    methods: str = typer.Option("meanshift,shipped,prior", "--methods",
-                                help="comma list: meanshift, rule, random, prior, shipped, a run dir or a policy file"),
+    methods: str = typer.Option(
+        "meanshift,shipped,prior",
+        "--methods",
+        help="comma list: meanshift, rule, random, prior, shipped, a run dir or a policy file",
+    ),
     shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
-    protocol: str = typer.Option("per-shape", "--protocol", help="per-shape | sequential (one swarm, the shapes in turn)"),
+    protocol: str = typer.Option(
+        "per-shape", "--protocol", help="per-shape | sequential (one swarm, the shapes in turn)"
+    ),
     steps: int = typer.Option(300, "--steps", min=1),
     seed: int = typer.Option(0, "--seed"),
     envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="directory for table.md / table.json"),
-    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads (float reductions, hence digits, depend on it)"),
+    out: Path | None = typer.Option(None, "-o", "--out", help="directory for table.md / table.json"),
+    threads: int = typer.Option(
+        1, "--threads", min=1, help="torch CPU threads (float reductions, hence digits, depend on it)"
+    ),
     json_out: bool = JsonOpt,
 ) -> None:
     """Table I side by side: each method on each shape (fixed pose), next to the paper's numbers."""
@@ -100,17 +116,38 @@ def compare_methods(
     names = parse_shape_list(shapes)
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     directory = out or default_run_dir("assembly", "compare", seed)
-    command = (f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --protocol {protocol} "
-               f"--steps {steps} --seed {seed} --envs {envs} --threads {threads}")
-    with Progress(TextColumn("[bold]compare"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  TextColumn("{task.fields[what]}"), console=stderr) as bar:
+    command = (
+        f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --protocol {protocol} "
+        f"--steps {steps} --seed {seed} --envs {envs} --threads {threads}"
+    )
+    with Progress(
+        TextColumn("[bold]compare"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[what]}"),
+        console=stderr,
+    ) as bar:
         job = bar.add_task("compare", total=len(names) * len(method_list), what="")
-        table = compare(method_list, names, protocol=protocol, steps=steps, seed=seed, n_envs=envs,
-                        progress=lambda m, s: bar.update(job, advance=1, what=f"{m} {s}"))
+        table = compare(
+            method_list,
+            names,
+            protocol=protocol,
+            steps=steps,
+            seed=seed,
+            n_envs=envs,
+            progress=lambda m, s: bar.update(job, advance=1, what=f"{m} {s}"),
+        )
     md, js = write_report(table, directory, command)
     if json_out:
-        emit_json({"command": command, "table_md": str(md), "table_json": str(js),
-                   "avg": {m: rs[-1].to_dict() for m, rs in table.items()}})
+        emit_json(
+            {
+                "command": command,
+                "table_md": str(md),
+                "table_json": str(js),
+                "avg": {m: rs[-1].to_dict() for m, rs in table.items()},
+            }
+        )
     else:
         typer.echo(md.read_text())
 
@@ -119,7 +156,7 @@ def compare_methods(
 def curves(
     runs: list[Path] = typer.Argument(..., help="training run directories (each with eval.csv)"),
     out: Path = typer.Option(..., "-o", "--out", help="output PNG"),
-    labels: Optional[str] = typer.Option(None, "--labels", help="comma list of names, one per run"),
+    labels: str | None = typer.Option(None, "--labels", help="comma list of names, one per run"),
 ) -> None:
     """Learning curves of several runs on one figure (e.g. with / without the prior: the paper's Fig. 6)."""
     from lamarl.learn.run_log import read_eval_log
@@ -128,7 +165,10 @@ def curves(
     names = [x.strip() for x in labels.split(",")] if labels else [r.name for r in runs]
     if len(names) != len(runs):
         raise ConfigError(f"--labels names {len(names)} runs but {len(runs)} were given")
-    panels: dict[str, dict[str, list[float]]] = {"mean M1 over eval shapes": {}, "colliding pairs (mean over eval shapes)": {}}
+    panels: dict[str, dict[str, list[float]]] = {
+        "mean M1 over eval shapes": {},
+        "colliding pairs (mean over eval shapes)": {},
+    }
     xs: list[float] = []
     for run, name in zip(runs, names):
         rows = read_eval_log(run)

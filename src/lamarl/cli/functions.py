@@ -9,7 +9,9 @@ from rich.console import Console
 
 from lamarl.cli.common import JsonOpt, emit_json
 
-functions_app = typer.Typer(help="Function bundles: prior policy (policy.py) + sparse reward (reward.py) + bundle.json.")
+functions_app = typer.Typer(
+    help="Function bundles: prior policy (policy.py) + sparse reward (reward.py) + bundle.json."
+)
 
 
 @functions_app.command("list")
@@ -20,11 +22,16 @@ def list_bundles(json_out: bool = JsonOpt) -> None:
     rows = []
     for name in bundled_names():
         meta = read_meta(BUNDLED_DIR / name)
-        rows.append({
-            "name": name, "mode": meta.mode, "has_prior": (BUNDLED_DIR / name / "policy.py").is_file(),
-            "basic_skills": meta.basic_skills, "key_sub_goals": meta.key_sub_goals,
-            "source": meta.provenance.get("source"),
-        })
+        rows.append(
+            {
+                "name": name,
+                "mode": meta.mode,
+                "has_prior": (BUNDLED_DIR / name / "policy.py").is_file(),
+                "basic_skills": meta.basic_skills,
+                "key_sub_goals": meta.key_sub_goals,
+                "source": meta.provenance.get("source"),
+            }
+        )
     if json_out:
         emit_json({"bundles": rows})
         return
@@ -68,7 +75,10 @@ def check(
             console.print(f"  protection layers: {', '.join(verdict.layers)}")
         for kind, stats in verdict.stats.items():
             if stats:
-                console.print(f"  {kind}: " + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items()))
+                console.print(
+                    f"  {kind}: "
+                    + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in stats.items())
+                )
     if not verdict.ok:
         raise typer.Exit(1)
 

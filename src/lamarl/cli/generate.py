@@ -9,7 +9,6 @@ The bundle directory is also the run directory: ``policy.py``, ``reward.py``, ``
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -18,7 +17,9 @@ from lamarl.runs import default_run_dir
 
 ModelOpt = typer.Option(None, "--model", envvar="LAMARL_LLM_MODEL", help="model name (or $LAMARL_LLM_MODEL)")
 BaseUrlOpt = typer.Option(
-    None, "--base-url", help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1 (default $OPENAI_BASE_URL, else OpenAI)"
+    None,
+    "--base-url",
+    help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1 (default $OPENAI_BASE_URL, else OpenAI)",
 )
 ReplayOpt = typer.Option(False, "--replay", help="answer every request from the cache (offline); a miss is an error")
 CacheDirOpt = typer.Option(None, "--cache-dir", help="reply cache (default <out>/llm/cache)")
@@ -27,27 +28,35 @@ TimeoutOpt = typer.Option(120.0, "--timeout", min=0.1, help="seconds to wait for
 
 def generate(
     task: str = typer.Option("assembly", "--task", help="task definition (lamarl.llm.tasks)"),
-    base_url: Optional[str] = BaseUrlOpt,
-    model: Optional[str] = ModelOpt,
-    out: Optional[Path] = typer.Option(None, "-o", "--out", help="bundle directory (default runs/<task>__generate__<sample>__<time>)"),
-    protocol: str = typer.Option("stages", "--protocol", help="stages (four stages + repairs) | official (the authors' two calls)"),
+    base_url: str | None = BaseUrlOpt,
+    model: str | None = ModelOpt,
+    out: Path | None = typer.Option(
+        None, "-o", "--out", help="bundle directory (default runs/<task>__generate__<sample>__<time>)"
+    ),
+    protocol: str = typer.Option(
+        "stages", "--protocol", help="stages (four stages + repairs) | official (the authors' two calls)"
+    ),
     no_cot: bool = typer.Option(False, "--no-cot", help="ablation: drop the chain-of-thought questions"),
     no_api: bool = typer.Option(False, "--no-api", help="ablation: drop the basic-API section"),
-    review: str = typer.Option("llm", "--review", help="llm | human (show functions and review, ask accept/reject/edit/repair)"),
+    review: str = typer.Option(
+        "llm", "--review", help="llm | human (show functions and review, ask accept/reject/edit/repair)"
+    ),
     max_repairs: int = typer.Option(2, "--max-repairs", min=0, max=10, help="repair rounds K"),
-    mode: Optional[str] = typer.Option(None, "--mode", help="robot | batched (default: the task's)"),
+    mode: str | None = typer.Option(None, "--mode", help="robot | batched (default: the task's)"),
     sample: int = typer.Option(0, "--sample", min=0, help="sample index: another value asks for a fresh sample"),
-    temperature: Optional[float] = typer.Option(None, "--temperature", help="sampling temperature (ignored by reasoning models)"),
+    temperature: float | None = typer.Option(
+        None, "--temperature", help="sampling temperature (ignored by reasoning models)"
+    ),
     replay: bool = ReplayOpt,
-    cache_dir: Optional[Path] = CacheDirOpt,
+    cache_dir: Path | None = CacheDirOpt,
     timeout: float = TimeoutOpt,
     max_requests: int = typer.Option(20, "--max-requests", min=1, help="budget: live requests"),
-    max_total_tokens: Optional[int] = typer.Option(None, "--max-total-tokens", min=1, help="budget: tokens"),
+    max_total_tokens: int | None = typer.Option(None, "--max-total-tokens", min=1, help="budget: tokens"),
     json_out: bool = JsonOpt,
 ) -> None:
     """Generate a prior policy and a sparse reward with an LLM, check them, write a function bundle."""
-    from lamarl.llm.client import open_client
-    from lamarl.llm.pipeline import GenerationFailed, GenerationOptions, FunctionGenerator
+    from lamarl.llm.pipeline import FunctionGenerator, GenerationFailed, GenerationOptions
+    from lamarl.llm.recording import open_client
     from lamarl.llm.tasks import get_task
 
     definition = get_task(task)

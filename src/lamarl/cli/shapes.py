@@ -33,7 +33,10 @@ def _info(name: str, r_avoid: float, robots: int, scaling: str, cell_size: float
 
 @shapes_app.command("list")
 def list_shapes(
-    r_avoid: float = RAvoidOpt, robots: int = RobotsOpt, scaling: str = ScalingOpt, cell_size: float = CellOpt,
+    r_avoid: float = RAvoidOpt,
+    robots: int = RobotsOpt,
+    scaling: str = ScalingOpt,
+    cell_size: float = CellOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """List the built-in shapes with their cell counts and capacity."""
@@ -45,15 +48,24 @@ def list_shapes(
     for col in ("shape", "n_cell", "l_cell (m)", "area (m²)", "max robots", "Mean-shift r_avoid"):
         table.add_column(col, justify="right")
     for i in infos:
-        table.add_row(i["shape"], str(i["n_cell"]), f"{i['l_cell']:.4f}", f"{i['area']:.3f}", str(i["max_robots"]),
-                      f"{i['meanshift_r_avoid']:.3f}")
+        table.add_row(
+            i["shape"],
+            str(i["n_cell"]),
+            f"{i['l_cell']:.4f}",
+            f"{i['area']:.3f}",
+            str(i["max_robots"]),
+            f"{i['meanshift_r_avoid']:.3f}",
+        )
     Console().print(table)
 
 
 @shapes_app.command("info")
 def info(
     shape: str = typer.Argument(..., help="A..Z, plus, or an image path"),
-    r_avoid: float = RAvoidOpt, robots: int = RobotsOpt, scaling: str = ScalingOpt, cell_size: float = CellOpt,
+    r_avoid: float = RAvoidOpt,
+    robots: int = RobotsOpt,
+    scaling: str = ScalingOpt,
+    cell_size: float = CellOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """n_cell, l_cell, area and the largest swarm that fits (4 n r_avoid² <= n_cell l_cell²)."""
@@ -69,7 +81,10 @@ def info(
 def render(
     shape: str = typer.Argument(..., help="A..Z, plus, or an image path"),
     out: Path = typer.Option(..., "-o", "--out", help="output PNG"),
-    r_avoid: float = RAvoidOpt, robots: int = RobotsOpt, scaling: str = ScalingOpt, cell_size: float = CellOpt,
+    r_avoid: float = RAvoidOpt,
+    robots: int = RobotsOpt,
+    scaling: str = ScalingOpt,
+    cell_size: float = CellOpt,
 ) -> None:
     """Draw the discretised shape (cells) to a PNG."""
     from lamarl.viz import render_region

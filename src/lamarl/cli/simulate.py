@@ -3,23 +3,41 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from lamarl.cli.common import (
-    DeviceOpt, JsonOpt, RAvoidOpt, RobotsOpt, RSenseOpt, ScalingOpt, SeedOpt, emit_json,
-    check_shapes, results_table, set_threads, stderr, task_config,
+    DeviceOpt,
+    JsonOpt,
+    RAvoidOpt,
+    RobotsOpt,
+    RSenseOpt,
+    ScalingOpt,
+    SeedOpt,
+    check_shapes,
+    emit_json,
+    results_table,
+    set_threads,
+    stderr,
+    task_config,
 )
 from lamarl.errors import ConfigError
 from lamarl.methods import CONTROLLERS, choices
 
 
 def run_sequence(
-    controller_name: str, shapes: list[str], config, *, steps: int, seed: int, envs: int, device: str,
-    functions: Optional[str] = None, record: bool = False,
+    controller_name: str,
+    shapes: list[str],
+    config,
+    *,
+    steps: int,
+    seed: int,
+    envs: int,
+    device: str,
+    functions: str | None = None,
+    record: bool = False,
 ):
     """Evaluate a controller on shapes in turn; returns (results, rollout, task, seconds)."""
     from lamarl.evaluate import evaluate_sequence
@@ -33,12 +51,26 @@ def run_sequence(
     controller_method(controller_name)  # an unknown name fails before a bundle is asked for
     controller = make_controller(controller_name, bundle)
     check_shapes(shapes, config)
-    with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
-                  TimeRemainingColumn(), console=stderr, transient=True) as bar:
+    with Progress(
+        TextColumn("[bold]simulate"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("steps"),
+        TimeRemainingColumn(),
+        console=stderr,
+        transient=True,
+    ) as bar:
         job = bar.add_task("simulate", total=steps * len(shapes))
         results, run, task = evaluate_sequence(
-            lambda task: controller, shapes, config, steps_per_shape=steps, seed=seed, n_envs=envs, device=device,
-            reward_fn=bundle.reward if bundle is not None else None, record=record,
+            lambda task: controller,
+            shapes,
+            config,
+            steps_per_shape=steps,
+            seed=seed,
+            n_envs=envs,
+            device=device,
+            reward_fn=bundle.reward if bundle is not None else None,
+            record=record,
             progress=lambda n: bar.advance(job, n),
         )
     return results, run, task
@@ -46,7 +78,7 @@ def run_sequence(
 
 def simulate(
     controller: str = typer.Option("meanshift", "--controller", help=choices(CONTROLLERS)),
-    shape: List[str] = typer.Option(["R"], "--shape", help="target shape; repeat for a sequence (Fig. 5)"),
+    shape: list[str] = typer.Option(["R"], "--shape", help="target shape; repeat for a sequence (Fig. 5)"),
     robots: int = RobotsOpt,
     r_avoid: float = RAvoidOpt,
     r_sense: float = RSenseOpt,
@@ -54,10 +86,10 @@ def simulate(
     steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
     seed: int = SeedOpt,
     envs: int = typer.Option(1, "--envs", min=1, help="parallel environments (independent initial states)"),
-    functions: Optional[str] = typer.Option(None, "--functions", help="function bundle (name or dir): prior and reward"),
-    gif: Optional[Path] = typer.Option(None, "--gif", help="write an animation of env 0 (GIF)"),
-    mp4: Optional[Path] = typer.Option(None, "--mp4", help="write an animation of env 0 (MP4, needs imageio-ffmpeg)"),
-    png: Optional[Path] = typer.Option(None, "--png", help="write trajectory panels of env 0 (PNG)"),
+    functions: str | None = typer.Option(None, "--functions", help="function bundle (name or dir): prior and reward"),
+    gif: Path | None = typer.Option(None, "--gif", help="write an animation of env 0 (GIF)"),
+    mp4: Path | None = typer.Option(None, "--mp4", help="write an animation of env 0 (MP4, needs imageio-ffmpeg)"),
+    png: Path | None = typer.Option(None, "--png", help="write trajectory panels of env 0 (PNG)"),
     fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second (a frame every 5 steps)"),
     obs_layout: str = typer.Option("paper", "--obs-layout", help="paper (190) or official (192)"),
     device: str = DeviceOpt,
@@ -73,25 +105,47 @@ def simulate(
         raise ConfigError(f"--mp4 path must end in .mp4, got {mp4.name!r}")
     config = task_config(robots, r_avoid, r_sense, scaling, obs_layout=obs_layout)
     results, run, task = run_sequence(
-        controller, list(shape), config, steps=steps, seed=seed, envs=envs, device=device, functions=functions,
+        controller,
+        list(shape),
+        config,
+        steps=steps,
+        seed=seed,
+        envs=envs,
+        device=device,
+        functions=functions,
         record=bool(gif or mp4 or png),
     )
     media = (
         write_media([(run, task.regions)], steps, config.r_avoid, png=png, gif=gif, mp4=mp4, title=controller, fps=fps)
-        if (gif or mp4 or png) else []
+        if (gif or mp4 or png)
+        else []
     )
     total_steps = steps * len(shape)
     speed = robots * envs * total_steps / max(run.sim_seconds, 1e-9)
     if json_out:
-        emit_json({
-            "controller": controller, "functions": functions, "robots": robots, "envs": envs,
-            "steps_per_shape": steps, "seed": seed, "results": [r.to_dict() for r in results],
-            "robot_steps_per_s": speed, "sim_seconds": run.sim_seconds, "media": media,
-        })
+        emit_json(
+            {
+                "controller": controller,
+                "functions": functions,
+                "robots": robots,
+                "envs": envs,
+                "steps_per_shape": steps,
+                "seed": seed,
+                "results": [r.to_dict() for r in results],
+                "robot_steps_per_s": speed,
+                "sim_seconds": run.sim_seconds,
+                "media": media,
+            }
+        )
         return
     console = Console()
-    console.print(results_table(f"{controller} ({robots} robots, {steps} steps per shape, seed {seed})", results,
-                                show_reward=functions is not None))
+    console.print(
+        results_table(
+            f"{controller} ({robots} robots, {steps} steps per shape, seed {seed})",
+            results,
+            show_reward=functions is not None,
+        )
+    )
     console.print(f"speed: {speed:,.0f} robot-steps/s (simulation only)")
     for m in media:
         console.print(f"wrote {m}")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 from rich.console import Console
@@ -18,9 +17,16 @@ from lamarl.runs import default_run_dir
 
 def _progress_bar() -> Progress:
     return Progress(
-        TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("episodes"),
-        TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
-        console=stderr, transient=False,
+        TextColumn("[bold]train"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("episodes"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[status]}"),
+        console=stderr,
+        transient=False,
     )
 
 
@@ -38,15 +44,20 @@ def _run(trainer, json_out: bool, log_every: int = 50) -> dict:
         def log_line(done: int, total: int, info: dict) -> None:
             if done // log_every > last[0] or done >= total:
                 last[0] = done // log_every
-                print(f"train: episode {done}/{total}  {info.get('wall_seconds', 0):.0f} s  {_status(info)}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"train: episode {done}/{total}  {info.get('wall_seconds', 0):.0f} s  {_status(info)}",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
         trainer.progress = log_line
         summary = trainer.run()
     else:
         with _progress_bar() as bar:
             job = bar.add_task("train", total=trainer.cfg.episodes, completed=trainer.episode, status="")
-            trainer.progress = lambda done, total, info: bar.update(job, completed=min(done, total), status=_status(info))
+            trainer.progress = lambda done, total, info: bar.update(
+                job, completed=min(done, total), status=_status(info)
+            )
             summary = trainer.run()
     curves = write_learning_curves(trainer.run_dir)
     if curves:
@@ -54,12 +65,14 @@ def _run(trainer, json_out: bool, log_every: int = 50) -> dict:
     if json_out:
         emit_json(summary)
     else:
-        Console().print(f"done: {summary['episodes_done']} episodes in {summary['wall_seconds']:.1f} s "
-                        f"({summary['seconds_per_episode']:.3f} s/episode); run directory {summary['run_dir']}")
+        Console().print(
+            f"done: {summary['episodes_done']} episodes in {summary['wall_seconds']:.1f} s "
+            f"({summary['seconds_per_episode']:.3f} s/episode); run directory {summary['run_dir']}"
+        )
     return summary
 
 
-def write_learning_curves(directory: Path) -> Optional[Path]:
+def write_learning_curves(directory: Path) -> Path | None:
     """``learning_curves.png`` from the run's ``eval.csv``: M1, M2 and collisions of each evaluation shape."""
     from lamarl.learn.run_log import read_eval_log
     from lamarl.viz import plot_curves
@@ -104,33 +117,43 @@ def _opt(name: str, flag: str, **kw):
 
 
 def train(
-    method: Optional[str] = _opt("method", "--method"),
-    functions: Optional[str] = _opt("functions", "--functions"),
-    preset: Optional[str] = _opt("preset", "--preset"),
-    episodes: Optional[int] = _opt("episodes", "--episodes", min=1),
-    envs: Optional[int] = _opt("envs", "--envs", min=1),
-    seed: Optional[int] = _opt("seed", "--seed"),
-    out: Optional[Path] = typer.Option(None, "--out", help="run directory (default runs/assembly__<method>__<bundle>__<seed>__<time>)"),
-    resume: Optional[Path] = typer.Option(None, "--resume", help="continue the run in this directory"),
-    eval_every: Optional[int] = _opt("eval_every", "--eval-every", min=1),
-    checkpoint_every: Optional[int] = _opt("checkpoint_every", "--checkpoint-every", min=1),
-    log_every: int = typer.Option(50, "--log-every", min=1, help="a plain progress line every N episodes when stderr is not a terminal"),
-    episode_length: Optional[int] = _opt("episode_length", "--episode-length", min=1),
-    batch_size: Optional[int] = _opt("batch_size", "--batch-size", min=1),
-    updates_per_episode: Optional[int] = _opt("updates_per_episode", "--updates-per-episode", min=0),
-    alpha: Optional[float] = _opt("alpha", "--alpha", min=0.0),
-    obs_layout: Optional[str] = _opt("obs_layout", "--obs-layout"),
-    shapes: Optional[str] = typer.Option(None, "--shapes", help="training shapes: comma list of letters, plus, image files (default A..Z)"),
+    method: str | None = _opt("method", "--method"),
+    functions: str | None = _opt("functions", "--functions"),
+    preset: str | None = _opt("preset", "--preset"),
+    episodes: int | None = _opt("episodes", "--episodes", min=1),
+    envs: int | None = _opt("envs", "--envs", min=1),
+    seed: int | None = _opt("seed", "--seed"),
+    out: Path | None = typer.Option(
+        None, "--out", help="run directory (default runs/assembly__<method>__<bundle>__<seed>__<time>)"
+    ),
+    resume: Path | None = typer.Option(None, "--resume", help="continue the run in this directory"),
+    eval_every: int | None = _opt("eval_every", "--eval-every", min=1),
+    checkpoint_every: int | None = _opt("checkpoint_every", "--checkpoint-every", min=1),
+    log_every: int = typer.Option(
+        50, "--log-every", min=1, help="a plain progress line every N episodes when stderr is not a terminal"
+    ),
+    episode_length: int | None = _opt("episode_length", "--episode-length", min=1),
+    batch_size: int | None = _opt("batch_size", "--batch-size", min=1),
+    updates_per_episode: int | None = _opt("updates_per_episode", "--updates-per-episode", min=0),
+    alpha: float | None = _opt("alpha", "--alpha", min=0.0),
+    obs_layout: str | None = _opt("obs_layout", "--obs-layout"),
+    shapes: str | None = typer.Option(
+        None, "--shapes", help="training shapes: comma list of letters, plus, image files (default A..Z)"
+    ),
     robots: int = typer.Option(30, "--robots", min=1, help="swarm size n_robot"),
-    settings: list[str] = typer.Option([], "--set", help="any TrainConfig field, KEY=VALUE (JSON value); task.KEY=VALUE for the task, e.g. --set gamma=0.99 --set task.area=2.0"),
+    settings: list[str] = typer.Option(
+        [],
+        "--set",
+        help="any TrainConfig field, KEY=VALUE (JSON value); task.KEY=VALUE for the task, e.g. --set gamma=0.99 --set task.area=2.0",
+    ),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
-    precision: Optional[str] = _opt("precision", "--precision"),
-    device: Optional[str] = _opt("device", "--device"),
+    precision: str | None = _opt("precision", "--precision"),
+    device: str | None = _opt("device", "--device"),
     json_out: bool = JsonOpt,
 ) -> None:
     """Train a shared-parameter MADDPG policy for shape assembly; --resume continues a run."""
     from lamarl.learn.config import preset_values
-    from lamarl.learn.train import Trainer, TrainConfig
+    from lamarl.learn.train import TrainConfig, Trainer
     from lamarl.shapes import LETTERS, parse_shape_list
     from lamarl.tasks.assembly import AssemblyConfig
 
@@ -143,18 +166,32 @@ def train(
     if obs_layout not in (None, "paper", "official"):
         raise ConfigError(f"--obs-layout must be 'paper' or 'official', got {obs_layout!r}")
     given = dict(
-        method=method, functions=functions, preset=preset, episodes=episodes, envs=envs, seed=seed,
-        eval_every=eval_every, checkpoint_every=checkpoint_every, episode_length=episode_length,
-        batch_size=batch_size, updates_per_episode=updates_per_episode, device=device, alpha=alpha,
-        precision=precision, obs_layout=obs_layout,
+        method=method,
+        functions=functions,
+        preset=preset,
+        episodes=episodes,
+        envs=envs,
+        seed=seed,
+        eval_every=eval_every,
+        checkpoint_every=checkpoint_every,
+        episode_length=episode_length,
+        batch_size=batch_size,
+        updates_per_episode=updates_per_episode,
+        device=device,
+        alpha=alpha,
+        precision=precision,
+        obs_layout=obs_layout,
     )
     top, task_fields = _parse_set(settings)
     fields = {**{k: v for k, v in given.items() if v is not None}, **top}
     try:
         layout = fields.get("obs_layout") or preset_values(fields.get("preset", "tuned"))["obs_layout"]
         task = AssemblyConfig(
-            obs_layout=layout, shapes=parse_shape_list(shapes) if shapes else LETTERS, n_robots=robots,
-            max_steps=fields.get("episode_length", TrainConfig.model_fields["episode_length"].default), **task_fields,
+            obs_layout=layout,
+            shapes=parse_shape_list(shapes) if shapes else LETTERS,
+            n_robots=robots,
+            max_steps=fields.get("episode_length", TrainConfig.model_fields["episode_length"].default),
+            **task_fields,
         )
         cfg = TrainConfig(**fields, task=task)
     except ValueError as exc:

@@ -18,4 +18,3 @@ __all__ = [
     "RuleController",
     "cosine_kernel",
 ]
-

@@ -20,10 +20,11 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -80,8 +81,13 @@ class AblationConfig(BaseModel):
 
     def identity(self) -> dict:
         """What must not change when a run is resumed."""
-        return {"model": self.model, "protocol": self.protocol, "max_repairs": self.max_repairs,
-                "temperature": self.temperature, "task": self.task}
+        return {
+            "model": self.model,
+            "protocol": self.protocol,
+            "max_repairs": self.max_repairs,
+            "temperature": self.temperature,
+            "task": self.task,
+        }
 
     def max_requests(self) -> int:
         """Upper bound of LLM calls of the whole run (the default budget)."""
@@ -127,8 +133,13 @@ class AblationReport:
     files: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"rows": [asdict(r) for r in self.rows], "config": self.config, "incomplete": self.incomplete,
-                "out_dir": self.out_dir, "files": self.files}
+        return {
+            "rows": [asdict(r) for r in self.rows],
+            "config": self.config,
+            "incomplete": self.incomplete,
+            "out_dir": self.out_dir,
+            "files": self.files,
+        }
 
     def markdown(self) -> str:
         lines = [
@@ -136,8 +147,17 @@ class AblationReport:
             "success judged automatically (lamarl.functions.judge); 95 % Wilson intervals.",
             "",
         ]
-        header = ["case", "trials", "success", "95 % CI", "bundles", "review passed", "tokens (prompt / completion)",
-                  "cost (USD)", "paper"]
+        header = [
+            "case",
+            "trials",
+            "success",
+            "95 % CI",
+            "bundles",
+            "review passed",
+            "tokens (prompt / completion)",
+            "cost (USD)",
+            "paper",
+        ]
         rows = []
         for r in self.rows:
             cost = "n/a" if r.cost_usd is None else f"{r.cost_usd:.2f}"
@@ -145,12 +165,25 @@ class AblationReport:
             if r.success_rate is None:  # a failed trial is no result, not 0 %
                 rows.append([r.label, "0", "no trial completed", "-", "-", "-", "-", "-", paper])
                 continue
-            rows.append([r.label, str(r.trials), f"{100 * r.success_rate:.1f} %",
-                         f"{100 * r.ci_low:.1f}-{100 * r.ci_high:.1f} %", str(r.generated), str(r.review_passed),
-                         f"{r.prompt_tokens:,} / {r.completion_tokens:,}", cost, paper])
+            rows.append(
+                [
+                    r.label,
+                    str(r.trials),
+                    f"{100 * r.success_rate:.1f} %",
+                    f"{100 * r.ci_low:.1f}-{100 * r.ci_high:.1f} %",
+                    str(r.generated),
+                    str(r.review_passed),
+                    f"{r.prompt_tokens:,} / {r.completion_tokens:,}",
+                    cost,
+                    paper,
+                ]
+            )
         lines.append(markdown(header, rows).rstrip("\n"))
         if self.incomplete:
-            lines += ["", f"{self.incomplete} trial(s) lost to transient server errors; rerun the command to fill them in."]
+            lines += [
+                "",
+                f"{self.incomplete} trial(s) lost to transient server errors; rerun the command to fill them in.",
+            ]
         return "\n".join(lines) + "\n"
 
 
@@ -295,7 +328,11 @@ def run_prompt_ablation(
 
 def _write_report(out: Path, records: dict, config: AblationConfig, incomplete: int) -> AblationReport:
     report = AblationReport(summarize(records, config), config.model_dump(), incomplete, str(out))
-    report.files = {"markdown": str(out / "table.md"), "json": str(out / "table.json"), "results": str(out / "results.jsonl")}
+    report.files = {
+        "markdown": str(out / "table.md"),
+        "json": str(out / "table.json"),
+        "results": str(out / "results.jsonl"),
+    }
     (out / "table.md").write_text(report.markdown(), encoding="utf-8")
     (out / "table.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8")
     return report

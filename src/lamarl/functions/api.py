@@ -64,7 +64,7 @@ class Snapshot:
     def n_robots(self) -> int:
         return int(self.position.shape[1])
 
-    def select(self, env_index: np.ndarray | list[int]) -> "Snapshot":
+    def select(self, env_index: np.ndarray | list[int]) -> Snapshot:
         """The same snapshot restricted to some envs."""
         idx = np.asarray(env_index)
         values = {}
@@ -74,7 +74,7 @@ class Snapshot:
         return Snapshot(**values)
 
     @staticmethod
-    def concat(snapshots: list["Snapshot"]) -> "Snapshot":
+    def concat(snapshots: list[Snapshot]) -> Snapshot:
         """Stack snapshots with equal N, K, M along the env axis (a battery of states)."""
         first = snapshots[0]
         values = {}
@@ -230,7 +230,9 @@ def render_api_section(mode: Mode = "robot") -> str:
         params = [p for p in sig.parameters.values() if p.name != "self"]
         ret = sig.return_annotation
         ret_s = f" -> {ret}" if ret is not inspect.Signature.empty else ""
-        args = ", ".join(f"{p.name}: {p.annotation}" if p.annotation is not inspect.Parameter.empty else p.name for p in params)
+        args = ", ".join(
+            f"{p.name}: {p.annotation}" if p.annotation is not inspect.Parameter.empty else p.name for p in params
+        )
         doc = inspect.getdoc(fn) or ""
         lines.append(f"def {name}({args}){ret_s}:")
         lines.append('    """' + doc.replace("\n", "\n    ") + '"""')

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import shutil
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +89,7 @@ def write_bundle(
     """Write a bundle directory (created if needed; existing files are replaced)."""
     directory = Path(directory)
     meta = meta if isinstance(meta, BundleMeta) else BundleMeta.model_validate(meta)
-    meta.provenance.setdefault("created", datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    meta.provenance.setdefault("created", datetime.now(UTC).isoformat(timespec="seconds"))
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "reward.py").write_text(reward_source)
     if policy_source is not None:

@@ -301,7 +301,9 @@ class Judge:
         task.reset(seed=self.config.seed + 1)
         with torch.no_grad():
             for _ in range(self.config.prior_rollout_steps):
-                task.step(torch.as_tensor(np.asarray(self.reference.policy(snapshot_from_task(task))), dtype=torch.float32))
+                task.step(
+                    torch.as_tensor(np.asarray(self.reference.policy(snapshot_from_task(task))), dtype=torch.float32)
+                )
         return snapshot_from_task(task)
 
     def _build_flips(self, rng: np.random.Generator) -> dict[str, _FlipSet]:
@@ -353,7 +355,9 @@ class Judge:
         task.reset(seed=self.config.seed + 2)
 
         def controller(t):
-            return torch.as_tensor(np.asarray(compiled.policy(snapshot_from_task(t)), dtype=np.float64), dtype=torch.float32)
+            return torch.as_tensor(
+                np.asarray(compiled.policy(snapshot_from_task(t)), dtype=np.float64), dtype=torch.float32
+            )
 
         run = rollout(task, controller, self.config.closed_loop_steps)
         return float(run.coverage[-10:].mean())

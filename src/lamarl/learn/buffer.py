@@ -47,8 +47,12 @@ class ReplayBuffer:
             raise ValueError(f"pushing {n} rows into a buffer of {self.capacity}")
         idx = (torch.arange(n, device=self.device) + self.cursor) % self.capacity
         for store, value in (
-            (self.obs, obs), (self.act, act), (self.prior, prior), (self.reward, reward),
-            (self.next_obs, next_obs), (self.done, done),
+            (self.obs, obs),
+            (self.act, act),
+            (self.prior, prior),
+            (self.reward, reward),
+            (self.next_obs, next_obs),
+            (self.done, done),
         ):
             store[idx] = value.to(self.device, torch.float32)
         self.cursor = (self.cursor + n) % self.capacity
@@ -59,4 +63,6 @@ class ReplayBuffer:
         if self.filled == 0:
             raise ValueError("sampling from an empty replay buffer")
         idx = torch.randint(self.filled, (batch_size,), generator=generator, device=generator.device).to(self.device)
-        return Batch(self.obs[idx], self.act[idx], self.prior[idx], self.reward[idx], self.next_obs[idx], self.done[idx])
+        return Batch(
+            self.obs[idx], self.act[idx], self.prior[idx], self.reward[idx], self.next_obs[idx], self.done[idx]
+        )

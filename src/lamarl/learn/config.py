@@ -39,8 +39,9 @@ class TrainConfig(BaseModel):
         None, description="function bundle (name or directory) giving the reward and the prior; unset: the method's"
     )
     preset: Preset = Field("tuned", description="tuned (default) | official (the authors' code) | paper (its text)")
-    episodes: int = setting(3000, "training episodes (one swarm for episode_length steps)", paper=3000, authors=3000,
-                            ge=1)
+    episodes: int = setting(
+        3000, "training episodes (one swarm for episode_length steps)", paper=3000, authors=3000, ge=1
+    )
     episode_length: int = setting(200, "steps per episode (dt = 0.1 s: 20 s)", paper=200, authors=200, ge=1)
     envs: int = Field(8, ge=1, description="environments simulated in parallel (the authors': 1)")
     batch_size: int = setting(512, "rows per gradient step", paper=512, authors=512, ge=1)
@@ -48,36 +49,72 @@ class TrainConfig(BaseModel):
     layers: int = setting(3, "hidden layers of actor and critic", paper=3, authors=3, ge=1)
     lr_actor: float = setting(1e-4, "actor learning rate (Adam)", paper=1e-4, authors=1e-4, gt=0)
     lr_critic: float = setting(1e-3, "critic learning rate (Adam)", paper=1e-3, authors=1e-3, gt=0)
-    gamma: float = setting(0.95, "discount factor; the paper states 0.99, the authors' code uses 0.95",
-                           paper=0.99, authors=0.95, ge=0, le=1)
+    gamma: float = setting(
+        0.95,
+        "discount factor; the paper states 0.99, the authors' code uses 0.95",
+        paper=0.99,
+        authors=0.95,
+        ge=0,
+        le=1,
+    )
     tau: float = setting(0.01, "soft target update rate (not stated in the paper)", authors=0.01, gt=0, le=1)
     alpha: float = setting(
-        0.15, "prior weight on ||a - a_prior||^2 in the actor loss; not stated in the paper, whose preset takes the "
-        "authors' effective 0.015 (0.03 x a per-component MSE); tuned: 0.15", paper=0.015, authors=0.015, ge=0,
+        0.15,
+        "prior weight on ||a - a_prior||^2 in the actor loss; not stated in the paper, whose preset takes the "
+        "authors' effective 0.015 (0.03 x a per-component MSE); tuned: 0.15",
+        paper=0.015,
+        authors=0.015,
+        ge=0,
     )
-    alpha_warmup: float = setting(0.15, "prior weight of the first alpha_warmup_updates updates",
-                                  paper=0.015, authors=0.15, ge=0)
-    alpha_warmup_updates: int = setting(20, "updates that use alpha_warmup (the authors': the 20 after episode 0)",
-                                        paper=0, authors=20, ge=0)
-    prior_mask: bool = setting(True, "skip rows whose prior action is ~0 (|component| < 0.01) in the prior term",
-                               paper=False, authors=True)
-    epsilon: float = setting(0.1, "P(the whole swarm acts uniformly at random) per step; the paper's 'exploration "
-                             "rate 0.6'", paper=0.6, authors=0.1, ge=0, le=1)
-    noise_start: float = setting(0.9, "Gaussian exploration std at episode 0 (action units, actions in [-1, 1]); "
-                                 "the paper's 'noise scale 0.1'", paper=0.1, authors=0.9, ge=0)
+    alpha_warmup: float = setting(
+        0.15, "prior weight of the first alpha_warmup_updates updates", paper=0.015, authors=0.15, ge=0
+    )
+    alpha_warmup_updates: int = setting(
+        20, "updates that use alpha_warmup (the authors': the 20 after episode 0)", paper=0, authors=20, ge=0
+    )
+    prior_mask: bool = setting(
+        True, "skip rows whose prior action is ~0 (|component| < 0.01) in the prior term", paper=False, authors=True
+    )
+    epsilon: float = setting(
+        0.1,
+        "P(the whole swarm acts uniformly at random) per step; the paper's 'exploration rate 0.6'",
+        paper=0.6,
+        authors=0.1,
+        ge=0,
+        le=1,
+    )
+    noise_start: float = setting(
+        0.9,
+        "Gaussian exploration std at episode 0 (action units, actions in [-1, 1]); the paper's 'noise scale 0.1'",
+        paper=0.1,
+        authors=0.9,
+        ge=0,
+    )
     noise_end: float = setting(0.5, "floor of the exploration std", paper=0.1, authors=0.5, ge=0)
-    noise_decay: float = setting(0.9 / 3000, "std decrease per episode (0.9/3000: the floor at episode ~1334)",
-                                 paper=0.0, authors=0.9 / 3000, ge=0)
+    noise_decay: float = setting(
+        0.9 / 3000,
+        "std decrease per episode (0.9/3000: the floor at episode ~1334)",
+        paper=0.0,
+        authors=0.9 / 3000,
+        ge=0,
+    )
     updates_per_episode: int = setting(20, "gradient steps per episode (x envs per rollout)", authors=20, ge=0)
-    buffer_rows: int = setting(600_000, "replay buffer capacity in robot-steps (100 episodes of 30 robots)",
-                               authors=600_000, ge=1)
+    buffer_rows: int = setting(
+        600_000, "replay buffer capacity in robot-steps (100 episodes of 30 robots)", authors=600_000, ge=1
+    )
     obs_layout: Literal["paper", "official"] = setting(
-        "official", "observation: paper (190 numbers, its Section III) | official (192, the authors' code)",
-        paper="paper", authors="official",
+        "official",
+        "observation: paper (190 numbers, its Section III) | official (192, the authors' code)",
+        paper="paper",
+        authors="official",
     )
     function_margin: float | None = setting(
-        1.3, "the generated prior and reward get r_avoid x this (a safety margin: 0.13 m at the default 0.1 m); "
-        "unset: the task's r_avoid. An explicit task.function_r_avoid wins", paper=None, authors=None, gt=0,
+        1.3,
+        "the generated prior and reward get r_avoid x this (a safety margin: 0.13 m at the default 0.1 m); "
+        "unset: the task's r_avoid. An explicit task.function_r_avoid wins",
+        paper=None,
+        authors=None,
+        gt=0,
     )
     precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = Field(0, description="seed of every generator (the authors' code: 226)")
@@ -95,7 +132,7 @@ class TrainConfig(BaseModel):
         return name
 
     @model_validator(mode="after")
-    def _fill(self) -> "TrainConfig":
+    def _fill(self) -> TrainConfig:
         if self.preset in _PRESET_KEY:
             for name, value in preset_values(self.preset).items():
                 if name not in self.model_fields_set:

@@ -34,7 +34,7 @@ class RunLog:
         self.run_dir = Path(run_dir)
         self._writer = None
 
-    def __enter__(self) -> "RunLog":
+    def __enter__(self) -> RunLog:
         from torch.utils.tensorboard import SummaryWriter  # imported here: it takes a second
 
         self._writer = SummaryWriter(str(self.run_dir / "tb"))
@@ -87,4 +87,3 @@ class RunLog:
         if self._writer is not None:
             for key, value in values.items():
                 self._writer.add_scalar(f"{namespace}/{key}", value, step)
-

@@ -19,8 +19,8 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 
@@ -69,8 +69,9 @@ class Trainer:
             raise ConfigError("--device cuda requested but CUDA is not available")
         self.bundle = load_bundle(cfg.functions)
         if cfg.alpha > 0 and not self.bundle.has_prior:
-            raise ConfigError(f"method {cfg.method!r} needs a bundle with a prior policy; "
-                              f"{self.bundle.describe()} has none")
+            raise ConfigError(
+                f"method {cfg.method!r} needs a bundle with a prior policy; {self.bundle.describe()} has none"
+            )
         if not resuming:  # only once the inputs are known to be valid
             self.run_dir = claim_run_dir(self.run_dir, cfg.model_dump_json(indent=2), unique=unique)
         self.log = RunLog(self.run_dir)
@@ -79,8 +80,17 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.task = AssemblyTask(cfg.task, n_envs=cfg.envs, device=cfg.device)
         self.learner = MADDPG(
-            cfg.task.obs_dim, 2, hidden=cfg.hidden, layers=cfg.layers, lr_actor=cfg.lr_actor, lr_critic=cfg.lr_critic,
-            gamma=cfg.gamma, tau=cfg.tau, alpha=cfg.alpha, prior_mask=cfg.prior_mask, precision=cfg.precision,
+            cfg.task.obs_dim,
+            2,
+            hidden=cfg.hidden,
+            layers=cfg.layers,
+            lr_actor=cfg.lr_actor,
+            lr_critic=cfg.lr_critic,
+            gamma=cfg.gamma,
+            tau=cfg.tau,
+            alpha=cfg.alpha,
+            prior_mask=cfg.prior_mask,
+            precision=cfg.precision,
             device=cfg.device,
         )
         self.buffer = ReplayBuffer(cfg.buffer_rows, cfg.task.obs_dim, 2, device=cfg.device)
@@ -137,8 +147,11 @@ class Trainer:
         self.wall_seconds += seconds
         steps_per_s = self.cfg.envs * self.cfg.episode_length / seconds
         return {
-            "episode": self.episode, "wall_seconds": round(self.wall_seconds, 3), "steps_per_s": steps_per_s,
-            "robot_steps_per_s": steps_per_s * self.cfg.task.n_robots, **rollout,
+            "episode": self.episode,
+            "wall_seconds": round(self.wall_seconds, 3),
+            "steps_per_s": steps_per_s,
+            "robot_steps_per_s": steps_per_s * self.cfg.task.n_robots,
+            **rollout,
             **{k: losses.get(k, float("nan")) for k in LOSSES},
         }
 
@@ -165,8 +178,12 @@ class Trainer:
             self._guard("prior action", prior)
             t4 = time.perf_counter()
             self.buffer.push(
-                obs.reshape(E * N, -1), act.reshape(E * N, 2), prior.reshape(E * N, 2), reward.reshape(E * N),
-                next_obs.reshape(E * N, -1), torch.zeros(E * N, device=task.device),
+                obs.reshape(E * N, -1),
+                act.reshape(E * N, 2),
+                prior.reshape(E * N, 2),
+                reward.reshape(E * N),
+                next_obs.reshape(E * N, -1),
+                torch.zeros(E * N, device=task.device),
             )
             total_reward += float(reward.mean())
             obs = next_obs
@@ -219,7 +236,11 @@ class Trainer:
         controller = ActorController(self.learner.actor)
         eval_cfg = self.cfg.task.model_copy(update={"max_steps": None})
         results, _ = evaluate_shapes(
-            lambda task: controller, self.cfg.eval_shapes, eval_cfg, steps=self.cfg.eval_steps, seed=12345,
+            lambda task: controller,
+            self.cfg.eval_shapes,
+            eval_cfg,
+            steps=self.cfg.eval_steps,
+            seed=12345,
             device=self.cfg.device,
         )
         self.timing["evaluation"] += time.perf_counter() - t0
@@ -258,19 +279,21 @@ class Trainer:
 
     # ------------------------------------------------------------------ persistence
     def save_checkpoint(self) -> None:
-        self.checkpoints.save({
-            "learner": self.learner.state_dict(),
-            "episode": self.episode,
-            "iteration": self.iteration,
-            "updates": self.updates,
-            "wall_seconds": self.wall_seconds,
-            "timing": self.timing,
-            "last_eval": self.last_eval,
-            "task_generator": self.task.generator.get_state(),
-            "generator": self.generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "config": self.cfg.model_dump_json(),
-        })
+        self.checkpoints.save(
+            {
+                "learner": self.learner.state_dict(),
+                "episode": self.episode,
+                "iteration": self.iteration,
+                "updates": self.updates,
+                "wall_seconds": self.wall_seconds,
+                "timing": self.timing,
+                "last_eval": self.last_eval,
+                "task_generator": self.task.generator.get_state(),
+                "generator": self.generator.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "config": self.cfg.model_dump_json(),
+            }
+        )
 
     def _restore(self, state: dict) -> None:
         self.learner.load_state_dict(state["learner"])
@@ -296,7 +319,7 @@ class Trainer:
         self.log.truncate_after(self.episode)
 
     @classmethod
-    def resume(cls, run_dir: Path, *, episodes: int | None = None, **kwargs) -> "Trainer":
+    def resume(cls, run_dir: Path, *, episodes: int | None = None, **kwargs) -> Trainer:
         """Reopen a run from its ``config.json`` and newest readable checkpoint (from scratch if it has none)."""
         cfg = config_from_run(run_dir)
         if episodes is not None:
@@ -307,11 +330,22 @@ class Trainer:
 
     def _save_policy(self) -> None:
         cfg = self.cfg
-        save_policy(self.run_dir / "policy.pt", self.learner.actor, {
-            "hidden": cfg.hidden, "layers": cfg.layers, "obs_layout": cfg.obs_layout, "method": cfg.method,
-            "functions": cfg.functions, "preset": cfg.preset, "episodes": self.episode, "seed": cfg.seed,
-            "task": json.loads(cfg.task.model_dump_json()), **provenance(),
-        })
+        save_policy(
+            self.run_dir / "policy.pt",
+            self.learner.actor,
+            {
+                "hidden": cfg.hidden,
+                "layers": cfg.layers,
+                "obs_layout": cfg.obs_layout,
+                "method": cfg.method,
+                "functions": cfg.functions,
+                "preset": cfg.preset,
+                "episodes": self.episode,
+                "seed": cfg.seed,
+                "task": json.loads(cfg.task.model_dump_json()),
+                **provenance(),
+            },
+        )
 
     def summary(self) -> dict:
         return {

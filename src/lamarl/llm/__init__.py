@@ -2,22 +2,21 @@
 caching and replay, and the four-stage pipeline with its repair loop.
 
 Data flow: :mod:`tasks` (what the task is) -> :mod:`prompts` (what the model is asked) -> :mod:`client`
-(how it is asked, logged and replayed) -> :mod:`parse` (what the reply holds) -> :mod:`pipeline` (stages,
+(how it is asked) -> :mod:`recording` (logged, cached, replayed, budgeted) -> :mod:`parse` and :mod:`replies` (what the reply holds) -> :mod:`pipeline` (stages,
 checks, repairs, bundle). Whether a bundle is behaviourally the paper's is judged beside the bundles,
 in :mod:`lamarl.functions.judge`, which holds no LLM code.
 """
 
 from lamarl.llm.client import (
-    Budget,
     ChatReply,
     ChatRequest,
     LLMClient,
     LLMError,
     OpenAICompatibleClient,
-    RecordingClient,
     RetryPolicy,
     ScriptedClient,
 )
+from lamarl.llm.recording import Budget, RecordingClient
 from lamarl.llm.tasks import TASKS, TaskDefinition, get_task
 
 __all__ = [

@@ -1,14 +1,11 @@
-"""LLM clients: one small interface, two implementations, and the recorder every call goes through.
+"""LLM clients: one small interface and two implementations (the recorder every call goes through is in
+:mod:`lamarl.llm.recording`).
 
 * :class:`OpenAICompatibleClient` talks to any OpenAI-compatible server (OpenAI, vLLM, Ollama, llama.cpp's
   server, LM Studio) through the ``openai`` SDK, with an explicit timeout and bounded retries with backoff
   on 429/5xx/timeouts/connection errors. The SDK's own retries are off so that every attempt is ours to
   count and the loop provably ends.
 * :class:`ScriptedClient` replays scripted replies (strings, callables, exceptions): the fake for tests.
-* :class:`RecordingClient` wraps either: it appends every request and reply (or error) to a JSONL log,
-  keeps a content-addressed cache of replies (so ``mode="replay"`` reruns a past generation offline and
-  identically; a miss is an error), and enforces a budget on requests and tokens.
-
 A cache key is the SHA-256 of the canonical JSON of what determines a reply: model, messages, sampling
 options and ``sample`` (which tells repeated samples of one prompt apart). The server address and the API
 key are not part of it: a model name identifies the model, and replay needs no server.
@@ -23,12 +20,11 @@ import random
 import re
 import threading
 import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Callable, Iterable, Literal, Protocol, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Literal, Protocol
 
 from lamarl.errors import LamarlError
-from lamarl.runs import append_jsonl
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
 
@@ -136,7 +132,12 @@ class ChatRequest:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens, "seed": self.seed}
 
     def key(self) -> str:
-        body = {"model": self.model, "messages": [dict(m) for m in self.messages], "options": self.options(), "sample": self.sample}
+        body = {
+            "model": self.model,
+            "messages": [dict(m) for m in self.messages],
+            "options": self.options(),
+            "sample": self.sample,
+        }
         if self.attempt:  # a re-ask of the same messages (official protocol) must not hit the first reply
             body["attempt"] = self.attempt
         return sha256_text(canonical_json(body))
@@ -162,7 +163,7 @@ class ChatReply:
         return asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "ChatReply":
+    def from_dict(d: dict) -> ChatReply:
         return ChatReply(**{k: d[k] for k in ChatReply.__dataclass_fields__ if k in d})
 
 
@@ -288,9 +289,7 @@ class OpenAICompatibleClient:
                 last = exc
             except oa.APIStatusError as exc:
                 if exc.status_code not in (408, 409, 429) and exc.status_code < 500:
-                    raise LLMRequestError(
-                        f"{self.base_url} answered {exc.status_code}: {_api_message(exc)}"
-                    ) from None
+                    raise LLMRequestError(f"{self.base_url} answered {exc.status_code}: {_api_message(exc)}") from None
                 last = exc
             except (oa.APIResponseValidationError, ValueError) as exc:  # ValueError: a body that is not JSON
                 last = exc
@@ -356,7 +355,7 @@ class ScriptedClient:
         self,
         script: Iterable[Scripted] = (),
         *,
-        responder: Callable[[ChatRequest], "str | Exception"] | None = None,
+        responder: Callable[[ChatRequest], str | Exception] | None = None,
         model: str = "scripted",
     ) -> None:
         self.model = model
@@ -373,223 +372,12 @@ class ScriptedClient:
             elif self._responder is not None:
                 item = self._responder
             else:
-                raise ScriptExhausted(f"scripted client has no reply left for request {len(self.requests)} ({request.tag})")
+                raise ScriptExhausted(
+                    f"scripted client has no reply left for request {len(self.requests)} ({request.tag})"
+                )
         if callable(item) and not isinstance(item, Exception):
             item = item(request)
         if isinstance(item, Exception):
             raise item
         prompt_chars = sum(len(m["content"]) for m in request.messages)
         return ChatReply(text=item, model=self.model, prompt_tokens=prompt_chars // 4, completion_tokens=len(item) // 4)
-
-
-# ---------------------------------------------------------------------------------------------- recorder
-@dataclass
-class Usage:
-    """Requests and tokens, as the run reports them (``generate --json``, the ablation table)."""
-
-    requests: int = 0
-    cached_requests: int = 0
-    prompt_tokens: int = 0
-    completion_tokens: int = 0
-
-    def add(self, reply: ChatReply, *, count_cached_tokens: bool = True) -> None:
-        """Count one reply; a cached reply's tokens count only with ``count_cached_tokens`` (a budget
-        counts what the server spent, a transcript what the conversation holds)."""
-        self.cached_requests += int(reply.cached)
-        if count_cached_tokens or not reply.cached:
-            self.prompt_tokens += reply.prompt_tokens
-            self.completion_tokens += reply.completion_tokens
-
-    def as_dict(self) -> dict:
-        return {"requests": self.requests, "cached_requests": self.cached_requests,
-                "prompt_tokens": self.prompt_tokens, "completion_tokens": self.completion_tokens}
-
-
-@dataclass
-class Budget:
-    """Caps on live (not cached) requests and on their tokens; ``None`` means no cap. Thread-safe."""
-
-    max_requests: int | None = None
-    max_tokens: int | None = None
-    spent: Usage = field(default_factory=Usage)
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
-
-    def acquire(self) -> None:
-        with self._lock:
-            if self.max_requests is not None and self.spent.requests >= self.max_requests:
-                raise BudgetExceeded(f"request budget spent ({self.max_requests} requests)")
-            tokens = self.spent.prompt_tokens + self.spent.completion_tokens
-            if self.max_tokens is not None and tokens >= self.max_tokens:
-                raise BudgetExceeded(f"token budget spent ({tokens} of {self.max_tokens} tokens)")
-            self.spent.requests += 1
-
-    def charge(self, reply: ChatReply) -> None:
-        with self._lock:
-            self.spent.add(reply, count_cached_tokens=False)
-
-    def usage(self) -> dict:
-        with self._lock:
-            return self.spent.as_dict()
-
-
-CacheMode = Literal["cache", "refresh", "replay"]
-
-
-class ReplyCache:
-    """Content-addressed store: ``<dir>/<key[:2]>/<key>.json`` holding the request and the reply."""
-
-    def __init__(self, directory: str | Path) -> None:
-        self.directory = Path(directory)
-
-    def _path(self, key: str) -> Path:
-        return self.directory / key[:2] / f"{key}.json"
-
-    def get(self, key: str) -> ChatReply | None:
-        path = self._path(key)
-        if not path.is_file():
-            return None
-        entry = json.loads(path.read_text(encoding="utf-8"))
-        return ChatReply.from_dict(entry["reply"])
-
-    def put(self, key: str, request: ChatRequest, reply: ChatReply) -> None:
-        path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        entry = {"key": key, "request": _request_record(request), "reply": reply.to_dict()}
-        tmp = path.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_text(canonical_json(entry), encoding="utf-8")
-        os.replace(tmp, path)
-
-
-def _request_record(request: ChatRequest) -> dict:
-    return {
-        "model": request.model,
-        "messages": [dict(m) for m in request.messages],
-        "options": request.options(),
-        "sample": request.sample,
-        "attempt": request.attempt,
-    }
-
-
-class RecordingClient:
-    """Log, cache, replay and budget around a client (``inner`` may be ``None`` in replay mode).
-
-    ``mode``: ``"cache"`` answers from the cache when it can and records what it fetches; ``"refresh"``
-    always asks the server and records; ``"replay"`` answers only from the cache (a miss is
-    :class:`ReplayMiss`). Every call, hit, miss and error is appended to ``log_path`` as one JSON line.
-    """
-
-    def __init__(
-        self,
-        inner: LLMClient | None,
-        *,
-        log_path: str | Path,
-        cache_dir: str | Path | None = None,
-        mode: CacheMode = "cache",
-        budget: Budget | None = None,
-        model: str | None = None,
-    ) -> None:
-        if mode == "replay" and cache_dir is None:
-            raise LLMRequestError("replay needs a cache directory")
-        if mode != "replay" and inner is None:
-            raise LLMRequestError(f"mode {mode!r} needs a client")
-        self.inner = inner
-        self.model = model or (inner.model if inner is not None else "replay")
-        self.mode = mode
-        self.cache = ReplyCache(cache_dir) if cache_dir is not None else None
-        self.budget = budget or Budget()
-        self.log_path = Path(log_path)
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        self.base_url = getattr(inner, "base_url", None)
-
-    def _log(self, event: str, request: ChatRequest, key: str, **extra) -> None:
-        record = {
-            "event": event,
-            "tag": request.tag,
-            "key": key,
-            "prompt_hash": prompt_hash(request.messages),
-            "model": request.model,
-            "base_url": self.base_url,
-            "options": request.options(),
-            "sample": request.sample,
-            "attempt": request.attempt,
-            "messages": [dict(m) for m in request.messages],
-            **extra,
-        }
-        append_jsonl(self.log_path, record)
-
-    def complete(self, request: ChatRequest) -> ChatReply:
-        key = request.key()
-        if self.cache is not None and self.mode != "refresh":
-            hit = self.cache.get(key)
-            if hit is not None:
-                hit.cached = True
-                self.budget.charge(hit)
-                self._log("cache_hit", request, key, reply=hit.text, usage=_usage(hit))
-                return hit
-            if self.mode == "replay":
-                self._log("replay_miss", request, key)
-                raise ReplayMiss(
-                    f"no recorded reply for the {request.tag or 'LLM'} request {key[:12]} "
-                    f"(model {request.model!r}) in {self.cache.directory}"
-                )
-        try:
-            self.budget.acquire()
-            reply = self.inner.complete(request)
-        except LLMError as exc:
-            self._log("error", request, key, error=f"{type(exc).__name__}: {exc}")
-            raise
-        self.budget.charge(reply)
-        if self.cache is not None:
-            self.cache.put(key, request, reply)
-        self._log(
-            "reply",
-            request,
-            key,
-            reply=reply.text,
-            usage=_usage(reply),
-            latency_s=round(reply.latency_s, 4),
-            attempts=reply.attempts,
-            finish_reason=reply.finish_reason,
-            reply_model=reply.model,
-            system_fingerprint=reply.system_fingerprint,
-        )
-        return reply
-
-
-def _usage(reply: ChatReply) -> dict:
-    return {"prompt_tokens": reply.prompt_tokens, "completion_tokens": reply.completion_tokens}
-
-
-def open_client(
-    model: str,
-    run_dir: str | Path,
-    *,
-    base_url: str | None = None,
-    api_key: str | None = None,
-    timeout_s: float = 120.0,
-    replay: bool = False,
-    cache_dir: str | Path | None = None,
-    max_requests: int | None = None,
-    max_tokens: int | None = None,
-    retry: RetryPolicy = RetryPolicy(),
-) -> RecordingClient:
-    """The client the commands use: an OpenAI-compatible server (none when replaying) behind the
-    recorder, logging to ``<run_dir>/llm/requests.jsonl`` and caching under ``cache_dir`` (default
-    ``<run_dir>/llm/cache``)."""
-    if not model:
-        raise LLMRequestError("no model given (--model or $LAMARL_LLM_MODEL)")
-    run_dir = Path(run_dir)
-    cache = Path(cache_dir) if cache_dir is not None else run_dir / "llm" / "cache"
-    if replay and not cache.is_dir():
-        raise ReplayMiss(f"replay needs recorded replies, and {cache} does not exist (pass --cache-dir)")
-    inner = None if replay else OpenAICompatibleClient(
-        model, base_url=base_url, api_key=api_key, timeout_s=timeout_s, retry=retry
-    )
-    return RecordingClient(
-        inner,
-        log_path=run_dir / "llm" / "requests.jsonl",
-        cache_dir=cache,
-        mode="replay" if replay else "cache",
-        budget=Budget(max_requests=max_requests, max_tokens=max_tokens),
-        model=model,
-    )

@@ -11,8 +11,8 @@ import ast
 import functools
 import json
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 from lamarl.errors import LamarlError
 from lamarl.functions.safety import AST_LOCK
@@ -183,9 +183,13 @@ def drop_stubs(source: str, names: Sequence[str]) -> str:
     lines = source.splitlines()
     skip: set[int] = set()
     for node in tree.body:
-        if isinstance(node, ast.FunctionDef) and node.name in names and all(
-            isinstance(s, ast.Pass) or (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))
-            for s in node.body
+        if (
+            isinstance(node, ast.FunctionDef)
+            and node.name in names
+            and all(
+                isinstance(s, ast.Pass) or (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))
+                for s in node.body
+            )
         ):
             first = min([node.lineno] + [d.lineno for d in node.decorator_list])
             skip.update(range(first - 1, node.end_lineno))

@@ -23,20 +23,30 @@ and invalid code is not sent back.
 
 from __future__ import annotations
 
-import json
 import threading
-import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Literal, Protocol
+from typing import Literal, Protocol
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from lamarl.errors import ConfigError, LamarlError, validation_message
+from lamarl.errors import ConfigError, LamarlError
 from lamarl.functions.api import ENTRY_POINTS, Mode, api_names
 from lamarl.llm import prompts
-from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, Message, Usage, prompt_hash
-from lamarl.llm.parse import ReplyFormatError, as_bool, drop_stubs, extract_json, extract_python, split_functions
+from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, Message, prompt_hash
+from lamarl.llm.parse import ReplyFormatError, drop_stubs, extract_python, split_functions
+from lamarl.llm.recording import Usage
+from lamarl.llm.replies import (
+    ConstraintAnalysis,
+    FunctionPlan,
+    ReviewVerdict,
+    parse_analysis,
+    parse_official_plan,
+    parse_official_review,
+    parse_plan,
+    parse_review,
+)
 from lamarl.llm.tasks import TaskDefinition
 from lamarl.runs import append_jsonl
 
@@ -45,128 +55,6 @@ MAX_HUMAN_EDITS = 5
 
 class GenerationFailed(LamarlError):
     """No acceptable functions after the allowed repair rounds (the run directory keeps the transcript)."""
-
-
-# ---------------------------------------------------------------------------------------------- schemas
-class Constraint(BaseModel):
-    model_config = ConfigDict(extra="ignore")
-
-    name: str = Field(min_length=1)
-    kind: Literal["basic", "complex"]
-
-    @field_validator("kind", mode="before")
-    @classmethod
-    def _lower(cls, v):
-        return v.strip().lower() if isinstance(v, str) else v
-
-
-class ConstraintAnalysis(BaseModel):
-    """Stage 2's answer: constraints (basic or complex), basic skills, key sub-goals."""
-
-    model_config = ConfigDict(extra="ignore")
-
-    constraints: list[Constraint] = Field(min_length=1)
-    basic_skills: list[str] = Field(min_length=1)
-    key_sub_goals: list[str] = Field(min_length=1)
-
-
-class FunctionPlan(BaseModel):
-    """What the functions implement, listed by the generation reply itself (``no_cot``, official)."""
-
-    model_config = ConfigDict(extra="ignore")
-
-    basic_skills: list[str] = Field(min_length=1)
-    key_sub_goals: list[str] = Field(min_length=1)
-
-
-class ReviewVerdict(BaseModel):
-    """Stage 4's answer. ``policy_ok``/``reward_ok`` accept JSON booleans and "true"/"false" strings."""
-
-    model_config = ConfigDict(extra="ignore")
-
-    policy_ok: bool
-    reward_ok: bool
-    missing_skills: list[str] = Field(default_factory=list)
-    policy_issues: list[str] = Field(default_factory=list)
-    missing_sub_goals: list[str] = Field(default_factory=list)
-    reward_issues: list[str] = Field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return self.policy_ok and self.reward_ok
-
-    def findings(self) -> list[str]:
-        out = []
-        if not self.policy_ok:
-            out += [f"robot_policy does not implement the skill: {s}" for s in self.missing_skills]
-            out += [f"robot_policy: {s}" for s in self.policy_issues]
-            if not (self.missing_skills or self.policy_issues):
-                out.append("the review rejected robot_policy without giving a reason")
-        if not self.reward_ok:
-            out += [f"compute_reward does not check the sub-goal: {s}" for s in self.missing_sub_goals]
-            out += [f"compute_reward: {s}" for s in self.reward_issues]
-            if not (self.missing_sub_goals or self.reward_issues):
-                out.append("the review rejected compute_reward without giving a reason")
-        return out
-
-
-def _parse_model(text: str, keys: tuple[str, ...], model: type[BaseModel], what: str):
-    """The reply's JSON block (holding ``keys``) validated as ``model``; a mismatch is a format error."""
-    data = extract_json(text, keys)
-    try:
-        return model.model_validate(data)
-    except ValidationError as exc:
-        raise ReplyFormatError(f"the {what} does not match the requested form ({validation_message(exc, limit=4)})") from None
-
-
-def parse_analysis(text: str) -> ConstraintAnalysis:
-    return _parse_model(text, ("basic_skills", "key_sub_goals"), ConstraintAnalysis, "analysis JSON")
-
-
-def parse_plan(text: str) -> FunctionPlan:
-    return _parse_model(text, ("basic_skills", "key_sub_goals"), FunctionPlan, "JSON block")
-
-
-def parse_review(text: str) -> ReviewVerdict:
-    return _parse_model(text, ("policy_ok", "reward_ok"), ReviewVerdict, "review JSON")
-
-
-def parse_official_plan(text: str) -> FunctionPlan:
-    data = extract_json(text, ("key_task_sub_goal", "basic_capabilities"))
-    try:
-        return FunctionPlan(basic_skills=data["basic_capabilities"], key_sub_goals=data["key_task_sub_goal"])
-    except ValidationError as exc:
-        raise ReplyFormatError(f"the json block does not match the requested form ({validation_message(exc, limit=4)})") from None
-
-
-def parse_official_review(text: str) -> ReviewVerdict:
-    """``{"review_output": [{"is_policy_function_ok": ..., "description": ...}, {"is_reward_function_ok": ...}]}``."""
-    data = extract_json(text, ("review_output",))
-    items = data["review_output"]
-    if isinstance(items, dict):
-        items = [items]
-    if not isinstance(items, list):
-        raise ReplyFormatError("review_output must be a list of objects")
-    found: dict[str, tuple[bool, str]] = {}
-    for item in items:
-        if not isinstance(item, dict):
-            continue
-        for key, name in (("is_policy_function_ok", "policy"), ("is_reward_function_ok", "reward")):
-            if key in item:
-                verdict = as_bool(item[key])
-                if verdict is None:
-                    raise ReplyFormatError(f"{key} must be true or false, got {item[key]!r}")
-                found[name] = (verdict, str(item.get("description", "")))
-    missing = [k for k in ("policy", "reward") if k not in found]
-    if missing:
-        raise ReplyFormatError(f"review_output lacks is_{missing[0]}_function_ok")
-    (p_ok, p_desc), (r_ok, r_desc) = found["policy"], found["reward"]
-    return ReviewVerdict(
-        policy_ok=p_ok,
-        reward_ok=r_ok,
-        policy_issues=[p_desc] if (p_desc and not p_ok) else [],
-        reward_issues=[r_desc] if (r_desc and not r_ok) else [],
-    )
 
 
 # ---------------------------------------------------------------------------------------------- checking
@@ -258,7 +146,9 @@ class GenerationOptions(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    protocol: Literal["stages", "official"] = Field("stages", description="four stages + repairs | the authors' two calls")
+    protocol: Literal["stages", "official"] = Field(
+        "stages", description="four stages + repairs | the authors' two calls"
+    )
     no_cot: bool = Field(False, description="ablation: drop the chain-of-thought questions")
     no_api: bool = Field(False, description="ablation: drop the basic-API section")
     review: Literal["llm", "human"] = "llm"
@@ -269,9 +159,11 @@ class GenerationOptions(BaseModel):
     max_tokens: int | None = None
 
     @model_validator(mode="after")
-    def _human_review_needs_stages(self) -> "GenerationOptions":
+    def _human_review_needs_stages(self) -> GenerationOptions:
         if self.protocol == "official" and self.review == "human":
-            raise ConfigError("the official protocol reviews with the LLM only; use --protocol stages for --review human")
+            raise ConfigError(
+                "the official protocol reviews with the LLM only; use --protocol stages for --review human"
+            )
         return self
 
 
@@ -385,7 +277,9 @@ class FunctionGenerator:
         o = self.options
         result = GenerationResult(ok=False, task=self.task.name, mode=self.mode, options=o.model_dump())
         result.transcript = str(self._transcript)
-        self._event("start", task=self.task.name, task_version=self.task.version, mode=self.mode, options=o.model_dump())
+        self._event(
+            "start", task=self.task.name, task_version=self.task.version, mode=self.mode, options=o.model_dump()
+        )
         try:
             if o.protocol == "official":
                 self._official(result)
@@ -394,7 +288,9 @@ class FunctionGenerator:
         except _Failed as exc:
             result.failure = str(exc)
         except LamarlError as exc:  # the server, the budget or the replay cache: a clear error for the caller
-            self._event("aborted", error=f"{type(exc).__name__}: {exc}", rounds=result.rounds, usage=self._usage.as_dict())
+            self._event(
+                "aborted", error=f"{type(exc).__name__}: {exc}", rounds=result.rounds, usage=self._usage.as_dict()
+            )
             raise
         result.usage = self._usage.as_dict()
         result.prompt_parts = dict(self._parts)
@@ -461,7 +357,9 @@ class FunctionGenerator:
 
         Returns (verdict, problems, accepted sources or None)."""
         o = self.options
-        review = prompts.review_prompt(plan.basic_skills, plan.key_sub_goals, policy, reward, self.mode, no_api=o.no_api)
+        review = prompts.review_prompt(
+            plan.basic_skills, plan.key_sub_goals, policy, reward, self.mode, no_api=o.no_api
+        )
         self._parts.update(review.parts)
         verdict: ReviewVerdict = self._ask_parsed(list(review.messages), "review", parse_review)
         self._event("review", **verdict.model_dump())
@@ -499,8 +397,11 @@ class FunctionGenerator:
         self._parts.update(prompt.parts)
         self._prompt_hash = prompt_hash(prompt.messages)
         code, policy, reward, plan = self._reask(
-            prompt.messages, "official.generation", lambda text: (*self._sources(text), parse_official_plan(text)),
-            "generation", on_attempt=lambda attempt: setattr(result, "rounds", attempt + 1),
+            prompt.messages,
+            "official.generation",
+            lambda text: (*self._sources(text), parse_official_plan(text)),
+            "generation",
+            on_attempt=lambda attempt: setattr(result, "rounds", attempt + 1),
         )
         result.policy_source, result.reward_source = policy, reward
         result.basic_skills, result.key_sub_goals = plan.basic_skills, plan.key_sub_goals

@@ -204,7 +204,10 @@ def stages_opening(task: TaskDefinition, mode: Mode, *, no_cot: bool, no_api: bo
     else:
         prompt.add(COT_GENERAL, cot, FORMAT_ANALYSIS)
         sections.append(("Analyse the task first", COT_GENERAL.text + "\n" + cot.text + "\n\n" + FORMAT_ANALYSIS.text))
-    prompt.messages = [{"role": "system", "content": ROLE_STAGES.text}, {"role": "user", "content": _sections(*sections)}]
+    prompt.messages = [
+        {"role": "system", "content": ROLE_STAGES.text},
+        {"role": "user", "content": _sections(*sections)},
+    ]
     return prompt
 
 
@@ -225,7 +228,13 @@ def _enumerate(items: list[str]) -> str:
 
 
 def review_prompt(
-    basic_skills: list[str], key_sub_goals: list[str], policy_source: str, reward_source: str, mode: Mode, *, no_api: bool
+    basic_skills: list[str],
+    key_sub_goals: list[str],
+    policy_source: str,
+    reward_source: str,
+    mode: Mode,
+    *,
+    no_api: bool,
 ) -> Prompt:
     prompt = Prompt([])
     prompt.add(REVIEW_ROLE, REVIEW_TASK)

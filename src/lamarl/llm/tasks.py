@@ -48,9 +48,7 @@ ASSEMBLY = TaskDefinition(
         "Inside the region, how can a robot decide from the positions of the unoccupied cells it senses "
         "whether it sits at the interior of those unoccupied cells rather than at their edge?",
     ),
-    notes=(
-        "Forming the overall shape is what training will achieve; it is not a condition the reward checks.",
-    ),
+    notes=("Forming the overall shape is what training will achieve; it is not a condition the reward checks.",),
     api_mode="robot",
     reference_bundle="paper",
 )

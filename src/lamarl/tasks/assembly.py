@@ -46,8 +46,9 @@ Episode End:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import fields
-from typing import Callable, Literal
+from typing import Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -70,7 +71,9 @@ class AssemblyConfig(BaseModel):
     r_avoid: float = Field(0.1, gt=0, description="collision radius r_avoid (m), paper convention")
     r_sense: float = Field(0.4, gt=0, description="sensing radius r_sense (m)")
     function_r_avoid: float | None = Field(
-        None, gt=0, description="r_avoid the generated functions are given (m); None: r_avoid. A value above "
+        None,
+        gt=0,
+        description="r_avoid the generated functions are given (m); None: r_avoid. A value above "
         "r_avoid is a safety margin: their repulsion and collision test act before a collision is counted",
     )
     n_hn: int = Field(6, ge=0, description="neighbours in the observation n_hn")
@@ -132,7 +135,7 @@ class AssemblyTask:
         config: AssemblyConfig | None = None,
         n_envs: int = 1,
         device: str | torch.device = "cpu",
-        reward_fn: Callable[["AssemblyTask"], torch.Tensor] | None = None,
+        reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
     ) -> None:
         self.config = config or AssemblyConfig()
         if n_envs < 1:
@@ -186,9 +189,18 @@ class AssemblyTask:
         """The current state, read-only (the task's own tensors: see :class:`~lamarl.tasks.base.StateView`)."""
         cfg = self.config
         return StateView(
-            position=self.pos, velocity=self.vel, cells=self.cells, cell_valid=self.cell_valid, l_cell=self.l_cell,
-            shape_index=self.shape_index, elapsed=self.elapsed, perception=self.perception, r_avoid=cfg.r_avoid,
-            r_sense=cfg.r_sense, function_r_avoid=cfg.functions_r_avoid, v_max=cfg.physics.v_max,
+            position=self.pos,
+            velocity=self.vel,
+            cells=self.cells,
+            cell_valid=self.cell_valid,
+            l_cell=self.l_cell,
+            shape_index=self.shape_index,
+            elapsed=self.elapsed,
+            perception=self.perception,
+            r_avoid=cfg.r_avoid,
+            r_sense=cfg.r_sense,
+            function_r_avoid=cfg.functions_r_avoid,
+            v_max=cfg.physics.v_max,
         )
 
     @property

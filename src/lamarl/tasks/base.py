@@ -123,8 +123,7 @@ class Task(Protocol):
         ...
 
     @property
-    def state(self) -> StateView:
-        ...
+    def state(self) -> StateView: ...
 
     def reset(self, *, seed: int | None = None, env_index: EnvIndex = None) -> tuple[torch.Tensor, dict]:
         """Re-draw all envs (or those in ``env_index``: indices or a ``[E]`` bool mask); returns (obs, info)."""

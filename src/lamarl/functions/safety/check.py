@@ -46,8 +46,16 @@ class CheckReport:
     notes: list[str] = field(default_factory=list)
 
 
-_HOST_LAYERS = ["ast-allowlist", "minimal-namespace", "child-process", "isolated-interpreter", "no-env-secrets",
-                "tmp-cwd", "wall-kill", "output-cap"]  # fmt: skip
+_HOST_LAYERS = [
+    "ast-allowlist",
+    "minimal-namespace",
+    "child-process",
+    "isolated-interpreter",
+    "no-env-secrets",
+    "tmp-cwd",
+    "wall-kill",
+    "output-cap",
+]
 _EXPECTED_SHAPE = {"policy": lambda s: (s.n_envs, s.n_robots, 2), "reward": lambda s: (s.n_envs, s.n_robots)}
 
 
@@ -120,7 +128,9 @@ class _Check:
         except (ValueError, TypeError) as e:
             layers, notes, records, running = [], [], [], None
             reward_file = self.sources["reward"][1]
-            self.errors.append(FunctionRuntimeError(f"the sandboxed process produced malformed output ({e})", None, reward_file))
+            self.errors.append(
+                FunctionRuntimeError(f"the sandboxed process produced malformed output ({e})", None, reward_file)
+            )
         if not any(kind == b"L" for kind, _ in run.frames) and not (run.timed_out or run.output_exceeded):
             raise SandboxUnavailable(
                 f"the sandbox process failed before running generated code (exit {run.returncode}): {run.stderr[-2000:]}"
@@ -154,7 +164,9 @@ class _Check:
         except FunctionError as e:
             self._fail(kind, type(e)(e.reason + at_state, e.line, e.filename))
         except (KeyError, ValueError, TypeError, IndexError) as e:
-            self._fail(kind, FunctionRuntimeError(f"the sandboxed process produced malformed output ({e})", None, filename))
+            self._fail(
+                kind, FunctionRuntimeError(f"the sandboxed process produced malformed output ({e})", None, filename)
+            )
 
     def _fail(self, kind: str, error: FunctionError) -> None:
         self.errors.append(error)
@@ -180,14 +192,22 @@ class _Check:
                 first, second = self.outputs[(kind, 0, k)], self.outputs[(kind, 1, k)]
                 if not np.array_equal(first, second):
                     diff = float(np.max(np.abs(first - second)))
-                    self._fail(kind, ContractViolation(
-                        f"non-deterministic: {KIND_ENTRY[kind]} gave different outputs for the same state {k} "
-                        f"(max difference {diff:g}); do not keep state between calls", self.def_lines[kind], self.sources[kind][1]))  # fmt: skip
+                    self._fail(
+                        kind,
+                        ContractViolation(
+                            f"non-deterministic: {KIND_ENTRY[kind]} gave different outputs for the same state {k} "
+                            f"(max difference {diff:g}); do not keep state between calls",
+                            self.def_lines[kind],
+                            self.sources[kind][1],
+                        ),
+                    )
                     break
 
     def report(self, layers: list[str], notes: list[str], records: list[dict]) -> CheckReport:
         """The verdict, with statistics of the first pass of every function that passed."""
-        first_pass = {k: [self.outputs[(k, 0, s)] for s in range(len(self.snapshots))] for k in self._complete() - self.failed}
+        first_pass = {
+            k: [self.outputs[(k, 0, s)] for s in range(len(self.snapshots))] for k in self._complete() - self.failed
+        }
         stats = {k: _stats(k, arrays, self.snapshots, records) for k, arrays in first_pass.items()}
         return CheckReport(
             ok=not self.errors,
@@ -233,7 +253,6 @@ def _parse_child_output(frames: list[tuple[bytes, bytes]]) -> tuple[list[str], l
             pending = obj if obj.get("status") == "ok" else None
             running = None
     return layers, notes, records, running
-
 
 
 def _abnormal_end(run: ChildRun, limits: Limits, filename: str) -> FunctionError:

@@ -114,14 +114,27 @@ def _evaluate(payload: dict, send: Send) -> None:
                         del programs[kind]
                         continue
                     values = np.ascontiguousarray(values, dtype="<f8")
-                    send(b"R", {**record, "status": "ok", "shape": list(values.shape), "seconds": time.perf_counter() - start})
+                    send(
+                        b"R",
+                        {**record, "status": "ok", "shape": list(values.shape), "seconds": time.perf_counter() - start},
+                    )
                     send(b"A", values.tobytes())
         for kind, program in programs.items():  # hidden state that did not (yet) change an output
             changed = changed_state(baseline[kind], program.state())
             if changed:
                 reason = f"keeps state between calls: {changed.split()[0]!r} changed; the functions must be pure"
-                send(b"R", {"kind": kind, "pass": -1, "snapshot": -1, "status": "error", "type": "ContractViolation",
-                            "reason": reason, "line": program.def_line})  # fmt: skip
+                send(
+                    b"R",
+                    {
+                        "kind": kind,
+                        "pass": -1,
+                        "snapshot": -1,
+                        "status": "error",
+                        "type": "ContractViolation",
+                        "reason": reason,
+                        "line": program.def_line,
+                    },
+                )
     except SandboxTimeout:  # the alarm fired in harness code between calls
         send(b"R", {**record, "status": "error", "type": "Timeout", "reason": "time limit exceeded", "line": None})
 
@@ -139,7 +152,13 @@ def _read_frames(data: bytes) -> list[tuple[bytes, bytes]]:
 
 
 def _child_env() -> dict[str, str]:
-    env = {"PATH": "/usr/bin:/bin", "LANG": "C.UTF-8", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {
+        "PATH": "/usr/bin:/bin",
+        "LANG": "C.UTF-8",
+        "OPENBLAS_NUM_THREADS": "1",
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+    }
     for key in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE"):
         if key in os.environ:
             env[key] = os.environ[key]
@@ -185,9 +204,14 @@ def run_child(
         try:
             proc = subprocess.Popen(
                 [sys.executable, "-I", "-B", "-c", bootstrap, f"lamarl-sandbox-of-{os.getpid()}"],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                cwd=workdir, env=_child_env(), close_fds=True, start_new_session=True,
-            )  # fmt: skip
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                cwd=workdir,
+                env=_child_env(),
+                close_fds=True,
+                start_new_session=True,
+            )
         except OSError as e:
             raise SandboxUnavailable(f"cannot start the sandbox interpreter {sys.executable}: {e}") from e
         reaped = False
@@ -201,13 +225,22 @@ def run_child(
             for stream in (proc.stdin, proc.stdout, proc.stderr):
                 if not stream.closed:
                     stream.close()
-        return ChildRun(_read_frames(out), returncode, timed_out, exceeded, cpu, time.monotonic() - start,
-                        err.decode("utf-8", "replace"))  # fmt: skip
+        return ChildRun(
+            _read_frames(out),
+            returncode,
+            timed_out,
+            exceeded,
+            cpu,
+            time.monotonic() - start,
+            err.decode("utf-8", "replace"),
+        )
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
 
 
-def _exchange(proc: subprocess.Popen, data_in: bytes, deadline: float, output_cap: int) -> tuple[bytes, bytes, bool, bool]:
+def _exchange(
+    proc: subprocess.Popen, data_in: bytes, deadline: float, output_cap: int
+) -> tuple[bytes, bytes, bool, bool]:
     """Write the payload and read stdout (at most ``output_cap`` bytes) and stderr (first 64 KiB) until EOF,
     the deadline, or shortly after the child exits (a grandchild may hold the pipes open).
     Returns (stdout, stderr, timed_out, output_exceeded)."""

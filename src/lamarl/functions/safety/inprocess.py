@@ -76,7 +76,9 @@ def _generated_line(tb, filename: str) -> int | None:
 class Program:
     """One validated source executed into its own minimal globals."""
 
-    def __init__(self, source: str, filename: str, mode: str, kind: str, *, wall_seconds: float | None, max_elements: int):
+    def __init__(
+        self, source: str, filename: str, mode: str, kind: str, *, wall_seconds: float | None, max_elements: int
+    ):
         tree, self.def_line = validated(source, filename, mode, kind)
         self.filename, self.mode, self.kind = filename, mode, kind
         self.wall_seconds, self.max_elements = wall_seconds, max_elements
@@ -117,7 +119,11 @@ class Program:
                 e.filename = self.filename
             raise
         except MemoryError as e:
-            raise ResourceLimit(f"out of memory: {e}" if str(e) else "out of memory", _generated_line(e.__traceback__, self.filename), self.filename) from None
+            raise ResourceLimit(
+                f"out of memory: {e}" if str(e) else "out of memory",
+                _generated_line(e.__traceback__, self.filename),
+                self.filename,
+            ) from None
         except Exception as e:
             line = _generated_line(e.__traceback__, self.filename)
             raise FunctionRuntimeError(f"{type(e).__name__}: {e}", line, self.filename) from None
@@ -151,15 +157,25 @@ class Program:
         except MemoryError:
             raise
         except Exception as e:
-            raise ContractViolation(f"{name} returned {type(value).__name__} that is not an array ({e})", self.def_line, self.filename) from None
+            raise ContractViolation(
+                f"{name} returned {type(value).__name__} that is not an array ({e})", self.def_line, self.filename
+            ) from None
         if arr.size > self.max_elements:
-            raise ResourceLimit(f"{name} returned {arr.size} elements (limit {self.max_elements})", self.def_line, self.filename)
+            raise ResourceLimit(
+                f"{name} returned {arr.size} elements (limit {self.max_elements})", self.def_line, self.filename
+            )
         if arr.dtype.kind not in "biuf":
-            raise ContractViolation(f"{name} returned dtype {arr.dtype}{where}; expected numbers (float or bool)", self.def_line, self.filename)
+            raise ContractViolation(
+                f"{name} returned dtype {arr.dtype}{where}; expected numbers (float or bool)",
+                self.def_line,
+                self.filename,
+            )
         if self.mode == "robot" and self.kind == "reward" and arr.shape == (1,):
             arr = arr.reshape(())
         if arr.shape != shape:
-            raise ContractViolation(f"{name} returned shape {arr.shape}{where}, expected {shape}", self.def_line, self.filename)
+            raise ContractViolation(
+                f"{name} returned shape {arr.shape}{where}, expected {shape}", self.def_line, self.filename
+            )
         return arr.astype(np.float64)
 
 

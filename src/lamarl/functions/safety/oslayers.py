@@ -30,22 +30,218 @@ _SECCOMP_TABLES = {
     # arch: (AUDIT_ARCH, denied with EPERM, clone, open (flags: arg 1) or None, openat (flags: arg 2), prlimit64)
     "x86_64": (
         0xC000003E,
-        [29, 30, 31, 41, 42, 43, 44, 46, 49, 50, 53, 57, 58, 59, 62, 64, 65, 66, 67, 68, 69, 70, 71, 76, 77, 82, 83,
-         84, 85, 86, 87, 88, 90, 91, 92, 93, 94, 101, 129, 132, 133, 155, 160, 161, 163, 165, 166, 167, 168, 169,
-         170, 171, 172, 173, 175, 176, 179, 188, 189, 190, 197, 198, 199, 200, 220, 234, 235, 240, 241, 242, 243,
-         244, 245, 246, 248, 249, 250, 258, 259, 260, 261, 263, 264, 265, 266, 268, 272, 280, 288, 297, 298, 300,
-         303, 304, 308, 310, 311, 312, 313, 316, 317, 319, 320, 321, 322, 323] + _COMMON_NEW,
-        56, 2, 257, 302,
+        [
+            29,
+            30,
+            31,
+            41,
+            42,
+            43,
+            44,
+            46,
+            49,
+            50,
+            53,
+            57,
+            58,
+            59,
+            62,
+            64,
+            65,
+            66,
+            67,
+            68,
+            69,
+            70,
+            71,
+            76,
+            77,
+            82,
+            83,
+            84,
+            85,
+            86,
+            87,
+            88,
+            90,
+            91,
+            92,
+            93,
+            94,
+            101,
+            129,
+            132,
+            133,
+            155,
+            160,
+            161,
+            163,
+            165,
+            166,
+            167,
+            168,
+            169,
+            170,
+            171,
+            172,
+            173,
+            175,
+            176,
+            179,
+            188,
+            189,
+            190,
+            197,
+            198,
+            199,
+            200,
+            220,
+            234,
+            235,
+            240,
+            241,
+            242,
+            243,
+            244,
+            245,
+            246,
+            248,
+            249,
+            250,
+            258,
+            259,
+            260,
+            261,
+            263,
+            264,
+            265,
+            266,
+            268,
+            272,
+            280,
+            288,
+            297,
+            298,
+            300,
+            303,
+            304,
+            308,
+            310,
+            311,
+            312,
+            313,
+            316,
+            317,
+            319,
+            320,
+            321,
+            322,
+            323,
+        ]
+        + _COMMON_NEW,
+        56,
+        2,
+        257,
+        302,
     ),
     "aarch64": (
         0xC00000B7,
-        [5, 6, 7, 14, 15, 16, 33, 34, 35, 36, 37, 38, 39, 40, 41, 45, 46, 51, 52, 53, 54, 55, 60, 88, 89, 97, 104,
-         105, 106, 117, 129, 130, 131, 138, 142, 161, 162, 164, 180, 181, 182, 183, 184, 185, 186, 187, 188, 189,
-         190, 191, 192, 193, 194, 195, 196, 197, 198, 199, 200, 201, 202, 203, 206, 211, 217, 218, 219, 221, 224,
-         225, 240, 241, 242, 262, 264, 265, 268, 270, 271, 272, 273, 276, 277, 279, 280, 281, 282] + _COMMON_NEW,
-        220, None, 56, 261,
+        [
+            5,
+            6,
+            7,
+            14,
+            15,
+            16,
+            33,
+            34,
+            35,
+            36,
+            37,
+            38,
+            39,
+            40,
+            41,
+            45,
+            46,
+            51,
+            52,
+            53,
+            54,
+            55,
+            60,
+            88,
+            89,
+            97,
+            104,
+            105,
+            106,
+            117,
+            129,
+            130,
+            131,
+            138,
+            142,
+            161,
+            162,
+            164,
+            180,
+            181,
+            182,
+            183,
+            184,
+            185,
+            186,
+            187,
+            188,
+            189,
+            190,
+            191,
+            192,
+            193,
+            194,
+            195,
+            196,
+            197,
+            198,
+            199,
+            200,
+            201,
+            202,
+            203,
+            206,
+            211,
+            217,
+            218,
+            219,
+            221,
+            224,
+            225,
+            240,
+            241,
+            242,
+            262,
+            264,
+            265,
+            268,
+            270,
+            271,
+            272,
+            273,
+            276,
+            277,
+            279,
+            280,
+            281,
+            282,
+        ]
+        + _COMMON_NEW,
+        220,
+        None,
+        56,
+        261,
     ),
-}  # fmt: skip
+}
 _SECCOMP_SYSCALL = {"x86_64": 317, "aarch64": 277}
 
 
@@ -63,14 +259,33 @@ def _bpf_program(arch: str) -> list[tuple[int, int, int, int]]:
     for nr in (435, 437):  # clone3, openat2: ENOSYS so that libc falls back to the filtered clone/openat
         prog += [(JEQ, 0, 1, nr), (RET, 0, 0, enosys)]
     # clone: threads only
-    prog += [(JEQ, 0, 4, nr_clone), (LD, 0, 0, 16), (JSET, 0, 1, _CLONE_THREAD), (RET, 0, 0, _SECCOMP_RET_ALLOW), (RET, 0, 0, eperm)]
+    prog += [
+        (JEQ, 0, 4, nr_clone),
+        (LD, 0, 0, 16),
+        (JSET, 0, 1, _CLONE_THREAD),
+        (RET, 0, 0, _SECCOMP_RET_ALLOW),
+        (RET, 0, 0, eperm),
+    ]
     # open/openat: read-only
     for nr, flags_offset in ((nr_open, 24), (nr_openat, 32)):
         if nr is not None:
-            prog += [(JEQ, 0, 4, nr), (LD, 0, 0, flags_offset), (JSET, 0, 1, _OPEN_WRITE_FLAGS), (RET, 0, 0, eperm), (RET, 0, 0, _SECCOMP_RET_ALLOW)]
+            prog += [
+                (JEQ, 0, 4, nr),
+                (LD, 0, 0, flags_offset),
+                (JSET, 0, 1, _OPEN_WRITE_FLAGS),
+                (RET, 0, 0, eperm),
+                (RET, 0, 0, _SECCOMP_RET_ALLOW),
+            ]
     # prlimit64: queries only (new_limit pointer, arg 2, must be NULL)
-    prog += [(JEQ, 0, 6, nr_prlimit), (LD, 0, 0, 32), (JEQ, 0, 3, 0), (LD, 0, 0, 36), (JEQ, 0, 1, 0),
-             (RET, 0, 0, _SECCOMP_RET_ALLOW), (RET, 0, 0, eperm)]  # fmt: skip
+    prog += [
+        (JEQ, 0, 6, nr_prlimit),
+        (LD, 0, 0, 32),
+        (JEQ, 0, 3, 0),
+        (LD, 0, 0, 36),
+        (JEQ, 0, 1, 0),
+        (RET, 0, 0, _SECCOMP_RET_ALLOW),
+        (RET, 0, 0, eperm),
+    ]
     prog.append((RET, 0, 0, _SECCOMP_RET_ALLOW))
     return prog
 
@@ -97,7 +312,9 @@ def _install_seccomp() -> str | None:
         if libc.prctl(38, 1, 0, 0, 0) != 0:  # PR_SET_NO_NEW_PRIVS
             return f"prctl(PR_SET_NO_NEW_PRIVS) failed: errno {ctypes.get_errno()}"
         # seccomp(SECCOMP_SET_MODE_FILTER, SECCOMP_FILTER_FLAG_TSYNC, &prog); prctl fallback filters one thread
-        rc = libc.syscall(ctypes.c_long(_SECCOMP_SYSCALL[arch]), ctypes.c_ulong(1), ctypes.c_ulong(1), ctypes.byref(prog))
+        rc = libc.syscall(
+            ctypes.c_long(_SECCOMP_SYSCALL[arch]), ctypes.c_ulong(1), ctypes.c_ulong(1), ctypes.byref(prog)
+        )
         if rc != 0:
             rc = libc.prctl(22, 2, ctypes.cast(ctypes.pointer(prog), ctypes.c_void_p).value, 0, 0)
             if rc != 0:
@@ -129,7 +346,9 @@ def _install_landlock(read_roots: list[str]) -> str | None:
             return f"landlock unavailable: errno {ctypes.get_errno()}"
         handled = (1 << _LANDLOCK_FS_BITS_BY_ABI.get(abi, 16)) - 1
         attr = struct.pack("<Q", handled)  # struct landlock_ruleset_attr: handled_access_fs only
-        ruleset = libc.syscall(ctypes.c_long(nr_create), ctypes.c_char_p(attr), ctypes.c_size_t(len(attr)), ctypes.c_uint(0))
+        ruleset = libc.syscall(
+            ctypes.c_long(nr_create), ctypes.c_char_p(attr), ctypes.c_size_t(len(attr)), ctypes.c_uint(0)
+        )
         if ruleset < 0:
             return f"landlock_create_ruleset failed: errno {ctypes.get_errno()}"
         try:
@@ -141,7 +360,16 @@ def _install_landlock(read_roots: list[str]) -> str | None:
                 try:
                     access = _LANDLOCK_FS_READ if os.path.isdir(root) else (1 << 2)
                     rule = struct.pack("<Qi", access, fd)  # struct landlock_path_beneath_attr (packed)
-                    if libc.syscall(ctypes.c_long(nr_add), ctypes.c_int(ruleset), ctypes.c_int(1), ctypes.c_char_p(rule), ctypes.c_uint(0)) != 0:
+                    if (
+                        libc.syscall(
+                            ctypes.c_long(nr_add),
+                            ctypes.c_int(ruleset),
+                            ctypes.c_int(1),
+                            ctypes.c_char_p(rule),
+                            ctypes.c_uint(0),
+                        )
+                        != 0
+                    ):
                         return f"landlock_add_rule({root}) failed: errno {ctypes.get_errno()}"
                 finally:
                     os.close(fd)

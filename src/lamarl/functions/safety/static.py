@@ -32,13 +32,55 @@ AST_LOCK = threading.RLock()
 MAX_SOURCE_CHARS = 200_000
 
 _ALLOWED_NODES = (
-    ast.Module, ast.FunctionDef, ast.arguments, ast.arg, ast.Return, ast.Assign, ast.AugAssign, ast.For,
-    ast.While, ast.If, ast.Expr, ast.Pass, ast.Break, ast.Continue, ast.Raise, ast.Assert, ast.Delete,
-    ast.BoolOp, ast.NamedExpr, ast.BinOp, ast.UnaryOp, ast.Lambda, ast.IfExp, ast.Dict, ast.Set, ast.ListComp,
-    ast.SetComp, ast.DictComp, ast.GeneratorExp, ast.Compare, ast.Call, ast.keyword, ast.FormattedValue,
-    ast.JoinedStr, ast.Constant, ast.Attribute, ast.Subscript, ast.Starred, ast.Name, ast.List, ast.Tuple,
-    ast.Slice, ast.comprehension, ast.expr_context, ast.boolop, ast.operator, ast.unaryop, ast.cmpop,
-)  # fmt: skip
+    ast.Module,
+    ast.FunctionDef,
+    ast.arguments,
+    ast.arg,
+    ast.Return,
+    ast.Assign,
+    ast.AugAssign,
+    ast.For,
+    ast.While,
+    ast.If,
+    ast.Expr,
+    ast.Pass,
+    ast.Break,
+    ast.Continue,
+    ast.Raise,
+    ast.Assert,
+    ast.Delete,
+    ast.BoolOp,
+    ast.NamedExpr,
+    ast.BinOp,
+    ast.UnaryOp,
+    ast.Lambda,
+    ast.IfExp,
+    ast.Dict,
+    ast.Set,
+    ast.ListComp,
+    ast.SetComp,
+    ast.DictComp,
+    ast.GeneratorExp,
+    ast.Compare,
+    ast.Call,
+    ast.keyword,
+    ast.FormattedValue,
+    ast.JoinedStr,
+    ast.Constant,
+    ast.Attribute,
+    ast.Subscript,
+    ast.Starred,
+    ast.Name,
+    ast.List,
+    ast.Tuple,
+    ast.Slice,
+    ast.comprehension,
+    ast.expr_context,
+    ast.boolop,
+    ast.operator,
+    ast.unaryop,
+    ast.cmpop,
+)
 _REJECT_HINTS = {
     ast.Import: "import statements are not allowed: np and math are already provided",
     ast.ImportFrom: "import statements are not allowed: np and math are already provided",
@@ -103,7 +145,9 @@ def _attribute_error(node: ast.Attribute) -> str | None:
     if _is_name(node.value, "np"):
         if attr in NUMPY_NAMES or attr == "linalg":
             return None
-        return f"np.{attr} is not available (only a numeric subset of numpy is provided, no np.random or file/OS access)"
+        return (
+            f"np.{attr} is not available (only a numeric subset of numpy is provided, no np.random or file/OS access)"
+        )
     if isinstance(node.value, ast.Attribute) and node.value.attr == "linalg" and _is_name(node.value.value, "np"):
         return None if attr in LINALG_NAMES else f"np.linalg.{attr} is not available"
     if _is_name(node.value, "math"):
@@ -126,7 +170,6 @@ def _parse(source: str, filename: str) -> ast.Module:
         raise UnsafeCode(f"cannot parse: {type(e).__name__}: {e}", None, filename) from None
 
 
-
 class _Rules(ast.NodeVisitor):
     """The allow-list, one ``visit_*`` per rule. Collects every problem; :func:`check_tree` reports the first.
 
@@ -145,7 +188,12 @@ class _Rules(ast.NodeVisitor):
         # first in source order; of nested nodes starting at one place the innermost (``np.f2py`` of
         # ``np.f2py.subprocess.run``); nodes without their own position after the statement they are in
         own = getattr(node, "lineno", None)
-        key = (own or self.lines.get(id(node), 0), own is None, getattr(node, "col_offset", 0), getattr(node, "end_col_offset", 0))
+        key = (
+            own or self.lines.get(id(node), 0),
+            own is None,
+            getattr(node, "col_offset", 0),
+            getattr(node, "end_col_offset", 0),
+        )
         self.problems.append((*key, reason))
 
     def visit(self, node: ast.AST) -> None:
@@ -166,18 +214,30 @@ class _Rules(ast.NodeVisitor):
         for stmt in node.body:
             if isinstance(stmt, ast.FunctionDef):
                 continue
-            if isinstance(stmt, ast.Expr) and isinstance(stmt.value, ast.Constant) and isinstance(stmt.value.value, str):
+            if (
+                isinstance(stmt, ast.Expr)
+                and isinstance(stmt.value, ast.Constant)
+                and isinstance(stmt.value.value, str)
+            ):
                 continue  # docstring
             if isinstance(stmt, (ast.Assign, ast.Pass)):
                 self._module_assignment(stmt)
                 continue
             hint = _REJECT_HINTS.get(type(stmt))
-            self.bad(stmt, hint or f"only function definitions and constant assignments are allowed at module level, not {type(stmt).__name__}")
+            self.bad(
+                stmt,
+                hint
+                or f"only function definitions and constant assignments are allowed at module level, not {type(stmt).__name__}",
+            )
 
     def _module_assignment(self, stmt: ast.stmt) -> None:
         """A module constant may not shadow an API or a builtin, nor read an API (it depends on the state)."""
         for sub in ast.walk(stmt):
-            if isinstance(sub, ast.Name) and isinstance(sub.ctx, ast.Store) and (sub.id in self.api | set(SAFE_BUILTINS)):
+            if (
+                isinstance(sub, ast.Name)
+                and isinstance(sub.ctx, ast.Store)
+                and (sub.id in self.api | set(SAFE_BUILTINS))
+            ):
                 self.bad(sub, f"module-level assignment to the reserved name '{sub.id}'")
             elif isinstance(sub, ast.Name) and isinstance(sub.ctx, ast.Load) and sub.id in self.api:
                 self.bad(sub, f"'{sub.id}' is only available inside functions (it depends on the state); use it there")
@@ -277,8 +337,13 @@ def _const_int(node: ast.AST):
     if bits > 10_000:
         return _HUGE
     try:
-        value = {ast.Pow: lambda: a**b, ast.Mult: lambda: a * b, ast.Add: lambda: a + b,
-                 ast.Sub: lambda: a - b, ast.LShift: lambda: a << b}[type(node.op)]()  # fmt: skip
+        value = {
+            ast.Pow: lambda: a**b,
+            ast.Mult: lambda: a * b,
+            ast.Add: lambda: a + b,
+            ast.Sub: lambda: a - b,
+            ast.LShift: lambda: a << b,
+        }[type(node.op)]()
     except (ValueError, ZeroDivisionError, OverflowError):
         return None
     return value if isinstance(value, int) else None
@@ -311,7 +376,9 @@ def _entry_point(tree: ast.Module, filename: str, mode: str, kind: str) -> ast.F
     wanted = f"{name}({', '.join(params)})"
     defs = [s for s in tree.body if isinstance(s, ast.FunctionDef) and s.name == name]
     if not defs:
-        raise ContractViolation(f"missing function: the {kind} must define `def {wanted}:` at module level", None, filename)
+        raise ContractViolation(
+            f"missing function: the {kind} must define `def {wanted}:` at module level", None, filename
+        )
     fn = defs[-1]
     a = fn.args
     got = f"{name}({ast.unparse(a)})"
