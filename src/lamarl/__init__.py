@@ -18,6 +18,9 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 _EXPORTS = {
     "AssemblyConfig": "lamarl.tasks.assembly",
     "AssemblyTask": "lamarl.tasks.assembly",
+    "Task": "lamarl.tasks.base",
+    "StateView": "lamarl.tasks.base",
+    "Controller": "lamarl.controllers.base",
     "get_shape": "lamarl.shapes",
     "load_bundle": "lamarl.functions.bundle",
     "FunctionBundle": "lamarl.functions.bundle",
