@@ -7,6 +7,7 @@ from pathlib import Path
 
 import matplotlib
 
+# The headless Agg backend must be chosen before pyplot is imported (E402 below): no display is needed.
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
@@ -119,7 +120,7 @@ def animate(
         raise ConfigError(f"video path must end in .gif or .mp4, got {path.name!r}")
     if path.suffix.lower() == ".mp4":
         try:
-            import imageio_ffmpeg  # noqa: F401
+            import imageio_ffmpeg  # noqa: F401 (imported only to see that it is installed)
         except ImportError:
             raise ConfigError("MP4 output needs imageio-ffmpeg: pip install 'lamarl[video]' (or use --gif)") from None
     frames = []

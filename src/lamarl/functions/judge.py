@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 
 from lamarl.errors import LamarlError
 from lamarl.functions.api import Mode, Snapshot, snapshot_from_task
@@ -64,17 +65,18 @@ class JudgeError(LamarlError):
     """The judge cannot be set up (e.g. the battery holds too few rewarded robots to flip)."""
 
 
-@dataclass(frozen=True)
-class JudgeConfig:
+class JudgeConfig(BaseModel):
     """Size of the battery; the defaults are what the prompt-ablation uses."""
 
-    n_states: int = 8  # sample_snapshots envs (half reset, half Mean-shift rollout)
-    prior_rollout_envs: int = 4
-    prior_rollout_steps: int = 60
-    flips_per_goal: int = 24
-    min_flips: int = 5
-    closed_loop_envs: int = 2
-    closed_loop_steps: int = 100
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    n_states: int = Field(8, ge=2, description="sample_snapshots envs (half reset, half Mean-shift rollout)")
+    prior_rollout_envs: int = Field(4, ge=1)
+    prior_rollout_steps: int = Field(60, ge=1)
+    flips_per_goal: int = Field(24, ge=1)
+    min_flips: int = Field(5, ge=1)
+    closed_loop_envs: int = Field(2, ge=1)
+    closed_loop_steps: int = Field(100, ge=10, description="the closed-loop M1 is the mean of the last 10 steps")
     seed: int = 0
 
 

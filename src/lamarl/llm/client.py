@@ -24,6 +24,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Literal, Protocol
 
+from pydantic import BaseModel, ConfigDict, Field
+
 from lamarl.errors import LamarlError
 
 DEFAULT_BASE_URL = "https://api.openai.com/v1"
@@ -176,15 +178,16 @@ class LLMClient(Protocol):
 
 
 # ---------------------------------------------------------------------------------------------- OpenAI-compatible
-@dataclass(frozen=True)
-class RetryPolicy:
+class RetryPolicy(BaseModel):
     """Bounded retries: at most ``max_attempts`` tries; delay ``base * 2**n`` (capped, 0-25 % jitter), or the
     server's ``Retry-After`` when it is at most ``retry_after_cap`` seconds."""
 
-    max_attempts: int = 4
-    base_delay_s: float = 0.5
-    max_delay_s: float = 8.0
-    retry_after_cap_s: float = 30.0
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    max_attempts: int = Field(4, ge=1)
+    base_delay_s: float = Field(0.5, ge=0)
+    max_delay_s: float = Field(8.0, ge=0)
+    retry_after_cap_s: float = Field(30.0, ge=0)
 
     def delay(self, attempt: int, retry_after: float | None, rng: random.Random) -> float:
         if retry_after is not None and 0 <= retry_after <= self.retry_after_cap_s:

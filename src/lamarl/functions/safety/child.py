@@ -21,7 +21,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -197,7 +197,7 @@ def run_child(
     deadline = start + limits.wall_seconds
     module, function = entry.split(":")
     bootstrap = f"import sys; sys.path[:0] = {list(path)!r}; from {module} import {function}; {function}()"
-    payload = {**payload, "limits": asdict(limits), "wall_budget": limits.wall_seconds - 0.3}
+    payload = {**payload, "limits": limits.model_dump(), "wall_budget": limits.wall_seconds - 0.3}
     data_in = pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL)
     workdir = tempfile.mkdtemp(prefix="lamarl-sandbox-")
     try:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pydantic import BaseModel, ConfigDict, Field
 
 from lamarl.errors import LamarlError
 
@@ -58,12 +58,13 @@ class SandboxUnavailable(LamarlError):
 ERROR_TYPES = {c.__name__: c for c in (UnsafeCode, ContractViolation, Timeout, ResourceLimit, FunctionRuntimeError)}
 
 
-@dataclass(frozen=True)
-class Limits:
+class Limits(BaseModel):
     """Limits of one :func:`~lamarl.functions.safety.check_functions` run (seconds, MiB of address space, output
     elements); :func:`~lamarl.functions.safety.compile_functions` takes its per-call defaults from here."""
 
-    wall_seconds: float = 10.0
-    cpu_seconds: float = 8.0
-    memory_mb: int = 1024
-    max_output_elements: int = 10_000_000
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    wall_seconds: float = Field(10.0, gt=0)
+    cpu_seconds: float = Field(8.0, gt=0)
+    memory_mb: int = Field(1024, ge=64)
+    max_output_elements: int = Field(10_000_000, ge=1)

@@ -259,8 +259,8 @@ def compile_functions(
     *,
     policy_filename: str = "policy.py",
     reward_filename: str = "reward.py",
-    wall_seconds: float | None = Limits.wall_seconds,
-    max_output_elements: int = Limits.max_output_elements,
+    wall_seconds: float | None = Limits().wall_seconds,
+    max_output_elements: int = Limits().max_output_elements,
 ) -> CompiledFunctions:
     """Validate and load generated functions in-process (``policy_source=None``: a reward-only bundle).
 
