@@ -37,6 +37,7 @@ class TrainableMethod:
     summary: str
     default_functions: str
     uses_prior: bool
+    needs_experts: bool = False
 
 
 def _meanshift(bundle):
@@ -76,6 +77,8 @@ TRAINABLE: dict[str, TrainableMethod] = {
     "lamarl": TrainableMethod("LAMARL: the bundle's sparse reward plus its prior policy", "paper", True),
     "no-prior": TrainableMethod("LAMARL without the prior policy (ablation 1)", "paper", False),
     "mdr": TrainableMethod("MADDPG with the manual reward of the authors' code (Table I's MDR)", "mdr", False),
+    # the bundle's reward is only logged: AIRL's discriminator gives the reward
+    "airl": TrainableMethod("AIRL (Fu et al. 2018) from expert demonstrations (--experts)", "mdr", False, True),
 }
 
 

@@ -12,7 +12,9 @@ from lamarl.functions.api import Snapshot, snapshot_from_task
 from lamarl.functions.safety import Limits
 from lamarl.tasks.assembly import AssemblyTask
 
-FAST = Limits(wall_seconds=3.0, cpu_seconds=2.0, memory_mb=512)
+# CPU time (2 s) stops a busy snippet whatever the load; the wall budget only has to outlast the child's
+# start-up on a loaded machine (with 3 s, a memory bomb under load was stopped by the wall, not by memory)
+FAST = Limits(wall_seconds=8.0, cpu_seconds=2.0, memory_mb=512)
 
 ROBOT_POLICY = '''
 def robot_policy(robot_id: int) -> np.ndarray:

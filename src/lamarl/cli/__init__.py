@@ -23,9 +23,9 @@ app = typer.Typer(
 
 
 def _register_all() -> None:
-    from lamarl.cli import demo, evaluate, experiment, functions, generate, shapes, simulate, train
+    from lamarl.cli import demo, evaluate, experiment, experts, functions, generate, shapes, simulate, train
 
-    for command in (shapes, simulate, functions, train, evaluate, generate, demo, experiment):
+    for command in (shapes, simulate, functions, experts, train, evaluate, generate, demo, experiment):
         command.register(app)
 
 

@@ -147,6 +147,7 @@ def train(
         help="any TrainConfig field, KEY=VALUE (JSON value); task.KEY=VALUE for the task, e.g. --set gamma=0.99 --set task.area=2.0",
     ),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    experts: Path | None = _opt("experts", "--experts"),
     precision: str | None = _opt("precision", "--precision"),
     device: str | None = _opt("device", "--device"),
     json_out: bool = JsonOpt,
@@ -181,6 +182,7 @@ def train(
         alpha=alpha,
         precision=precision,
         obs_layout=obs_layout,
+        experts=str(experts) if experts else None,
     )
     top, task_fields = _parse_set(settings)
     fields = {**{k: v for k, v in given.items() if v is not None}, **top}

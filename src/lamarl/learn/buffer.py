@@ -19,6 +19,7 @@ class Batch(NamedTuple):
     reward: torch.Tensor  # [B]
     next_obs: torch.Tensor  # [B, obs_dim]
     done: torch.Tensor  # [B]
+    log_pi: torch.Tensor | None = None  # [B] log-density of the exploration that chose act (AIRL)
 
 
 class ReplayBuffer:
@@ -34,14 +35,15 @@ class ReplayBuffer:
         self.prior = torch.zeros(self.capacity, act_dim, **f)
         self.reward = torch.zeros(self.capacity, **f)
         self.done = torch.zeros(self.capacity, **f)
+        self.log_pi = torch.zeros(self.capacity, **f)
         self.cursor = 0
         self.filled = 0
 
     def __len__(self) -> int:
         return self.filled
 
-    def push(self, obs, act, prior, reward, next_obs, done) -> None:
-        """Add rows: tensors ``[R, ...]`` (flatten envs x robots before calling)."""
+    def push(self, obs, act, prior, reward, next_obs, done, log_pi=None) -> None:
+        """Add rows: tensors ``[R, ...]`` (flatten envs x robots before calling); ``log_pi`` defaults to 0."""
         n = obs.shape[0]
         if n > self.capacity:
             raise ValueError(f"pushing {n} rows into a buffer of {self.capacity}")
@@ -53,6 +55,7 @@ class ReplayBuffer:
             (self.reward, reward),
             (self.next_obs, next_obs),
             (self.done, done),
+            (self.log_pi, torch.zeros(n) if log_pi is None else log_pi),
         ):
             store[idx] = value.to(self.device, torch.float32)
         self.cursor = (self.cursor + n) % self.capacity
@@ -64,5 +67,11 @@ class ReplayBuffer:
             raise ValueError("sampling from an empty replay buffer")
         idx = torch.randint(self.filled, (batch_size,), generator=generator, device=generator.device).to(self.device)
         return Batch(
-            self.obs[idx], self.act[idx], self.prior[idx], self.reward[idx], self.next_obs[idx], self.done[idx]
+            self.obs[idx],
+            self.act[idx],
+            self.prior[idx],
+            self.reward[idx],
+            self.next_obs[idx],
+            self.done[idx],
+            self.log_pi[idx],
         )

@@ -124,6 +124,15 @@ class TrainConfig(BaseModel):
     eval_steps: int = Field(200, ge=1, description="steps of each periodic evaluation")
     checkpoint_every: int = Field(50, ge=1, description="checkpoint every this many episodes")
     task: AssemblyConfig | None = Field(None, description="the task; unset: the 26 letters, episode_length steps")
+    experts: str | None = Field(None, description="AIRL: expert directory ('lamarl experts collect')")
+    disc_hidden: int = setting(180, "AIRL discriminator: units per hidden layer", paper=180, authors=180, ge=1)
+    disc_layers: int = setting(4, "AIRL discriminator: hidden layers of g and h", paper=4, authors=4, ge=1)
+    lr_discriminator: float = setting(1e-3, "AIRL discriminator learning rate (Adam)", paper=1e-3, authors=1e-3, gt=0)
+    expert_batch: int = setting(
+        3072, "AIRL: expert rows per discriminator update (with batch_size policy rows)", paper=3072, authors=3072, ge=1
+    )
+    disc_updates: int = setting(20, "AIRL: discriminator updates per round", authors=20, ge=0)
+    disc_every: int = setting(3, "AIRL: a discriminator round every this many episodes", authors=3, ge=1)
 
     @field_validator("method")
     @classmethod
@@ -140,6 +149,8 @@ class TrainConfig(BaseModel):
         method = trainable_method(self.method)
         if self.functions is None:
             self.functions = method.default_functions
+        if method.needs_experts and not self.experts:
+            raise ConfigError(f"method {self.method!r} needs --experts DIR (collect it with 'lamarl experts collect')")
         if not method.uses_prior:
             self.alpha = self.alpha_warmup = 0.0
         elif self.alpha == 0:

@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 from lamarl.errors import ConfigError, LamarlError
+from lamarl.learn.airl import UNIFORM_LOG_PI, gaussian_log_pi
 from lamarl.learn.buffer import ReplayBuffer
 from lamarl.learn.checkpoints import Checkpointer
 from lamarl.learn.config import TrainConfig, alpha_at, noise_at
@@ -36,6 +37,7 @@ from lamarl.runs import claim_run_dir
 from lamarl.tasks.assembly import AssemblyTask
 
 LOSSES = ("critic_loss", "actor_loss", "q_mean", "prior_loss")
+DISCRIMINATOR_LOSSES = ("disc_loss", "disc_accuracy_policy", "disc_accuracy_expert")
 
 
 class TrainingError(LamarlError):
@@ -96,6 +98,10 @@ class Trainer:
         self.buffer = ReplayBuffer(cfg.buffer_rows, cfg.task.obs_dim, 2, device=cfg.device)
         self.generator = torch.Generator(device=cfg.device)
         self.generator.manual_seed(cfg.seed + 1)
+        self.experts = self.discriminator = None
+        if cfg.experts:
+            self._build_discriminator()
+        self.loss_keys = LOSSES + (DISCRIMINATOR_LOSSES if self.discriminator is not None else ())
         self.episode = 0
         self.iteration = 0
         self.updates = 0
@@ -152,7 +158,7 @@ class Trainer:
             "steps_per_s": steps_per_s,
             "robot_steps_per_s": steps_per_s * self.cfg.task.n_robots,
             **rollout,
-            **{k: losses.get(k, float("nan")) for k in LOSSES},
+            **{k: losses.get(k, float("nan")) for k in self.loss_keys},
         }
 
     # ------------------------------------------------------------------ one iteration
@@ -170,7 +176,7 @@ class Trainer:
             t0 = time.perf_counter()
             prior = self.bundle.prior_action(task) if cfg.alpha > 0 else torch.zeros(E, N, 2, device=task.device)
             t1 = time.perf_counter()
-            act = self._explore(obs, sigma)
+            act, log_pi = self._explore(obs, sigma)
             t2 = time.perf_counter()
             next_obs, _, _, _, _ = task.step(act)
             t3 = time.perf_counter()
@@ -184,6 +190,7 @@ class Trainer:
                 reward.reshape(E * N),
                 next_obs.reshape(E * N, -1),
                 torch.zeros(E * N, device=task.device),
+                log_pi.reshape(E * N),
             )
             total_reward += float(reward.mean())
             obs = next_obs
@@ -192,9 +199,10 @@ class Trainer:
             self.timing["simulation"] += (t3 - t2) + (time.perf_counter() - t4)
         return {"reward_mean": total_reward / cfg.episode_length, "noise": sigma}
 
-    def _explore(self, obs: torch.Tensor, sigma: float) -> torch.Tensor:
+    def _explore(self, obs: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The authors' exploration: Gaussian noise of std ``sigma`` on the actor's action, clamped to
-        [-1, 1]; with probability epsilon per env and step the whole swarm acts uniformly at random."""
+        [-1, 1]; with probability epsilon per env and step the whole swarm acts uniformly at random.
+        Returns the action and its exploration log-density (AIRL's log pi, before the clamp)."""
         E = obs.shape[0]
         with torch.no_grad():
             act = self.learner.actor(obs)
@@ -202,7 +210,8 @@ class Trainer:
         act = (act + noise).clamp(-1.0, 1.0)
         random_swarm = torch.rand(E, 1, 1, generator=self.generator, device=act.device) < self.cfg.epsilon
         uniform = torch.rand(act.shape, generator=self.generator, device=act.device) * 2.0 - 1.0
-        return torch.where(random_swarm, uniform, act)
+        log_pi = torch.where(random_swarm[..., 0], UNIFORM_LOG_PI, gaussian_log_pi(noise, sigma))
+        return torch.where(random_swarm, uniform, act), log_pi
 
     def train_steps(self) -> dict:
         """``updates_per_episode * envs`` MADDPG updates; mean losses (``{}`` while the buffer fills)."""
@@ -210,15 +219,19 @@ class Trainer:
         if len(self.buffer) < cfg.batch_size or cfg.updates_per_episode == 0:
             return {}
         t0 = time.perf_counter()
+        out = self._discriminator_steps() if self.discriminator is not None else {}
         sums = dict.fromkeys(LOSSES, 0.0)
         n = cfg.updates_per_episode * cfg.envs
         for _ in range(n):
             self.learner.alpha = alpha_at(cfg, self.updates)
-            stats = self.learner.update(self.buffer.sample(cfg.batch_size, self.generator))
+            batch = self.buffer.sample(cfg.batch_size, self.generator)
+            if self.discriminator is not None:  # AIRL: the current discriminator's reward, not the stored one
+                batch = batch._replace(reward=self.discriminator.reward(*self._airl_view(batch)))
+            stats = self.learner.update(batch)
             self.updates += 1
             for k in sums:
                 sums[k] += getattr(stats, k)
-        out = {k: v / n for k, v in sums.items()}
+        out.update({k: v / n for k, v in sums.items()})
         for k, v in out.items():
             if not math.isfinite(v):
                 self.save_checkpoint()
@@ -227,6 +240,52 @@ class Trainer:
                 )
         self.timing["updates"] += time.perf_counter() - t0
         return out
+
+    # ------------------------------------------------------------------ AIRL
+    def _build_discriminator(self) -> None:
+        from lamarl.learn.airl import Discriminator
+        from lamarl.learn.experts import ExpertData, ExpertDataError
+
+        cfg = self.cfg
+        self.experts = ExpertData(Path(cfg.experts), device=cfg.device)
+        layout = self.experts.spec.task.get("obs_layout")
+        if self.experts.obs_dim != cfg.task.obs_dim or layout != cfg.task.obs_layout:
+            raise ExpertDataError(
+                f"expert observations are {layout!r} ({self.experts.obs_dim} numbers) but the learner uses "
+                f"{cfg.task.obs_layout!r} ({cfg.task.obs_dim}); collect them with --obs-layout {cfg.task.obs_layout}"
+            )
+        self.discriminator = Discriminator(
+            cfg.task.obs_dim,
+            2,
+            hidden=cfg.disc_hidden,
+            layers=cfg.disc_layers,
+            gamma=cfg.gamma,
+            lr=cfg.lr_discriminator,
+        ).to(cfg.device)
+
+    @staticmethod
+    def _airl_view(batch):
+        return batch.obs, batch.act, batch.next_obs, batch.done, batch.log_pi
+
+    def _discriminator_steps(self) -> dict:
+        """The authors' schedule: ``disc_updates`` updates for every episode of this rollout that is a
+        multiple of ``disc_every``, each on ``batch_size`` policy rows and ``expert_batch`` expert rows."""
+        cfg = self.cfg
+        rounds = sum(1 for e in range(self.episode, self.episode + cfg.envs) if e % cfg.disc_every == 0)
+        stats = [
+            self.discriminator.update(
+                self._airl_view(self.buffer.sample(cfg.batch_size, self.generator)),
+                self.experts.sample(cfg.expert_batch, self.generator),
+            )
+            for _ in range(rounds * cfg.disc_updates)
+        ]
+        if not stats:
+            return {}
+        return {
+            "disc_loss": sum(s.loss for s in stats) / len(stats),
+            "disc_accuracy_policy": sum(s.accuracy_policy for s in stats) / len(stats),
+            "disc_accuracy_expert": sum(s.accuracy_expert for s in stats) / len(stats),
+        }
 
     def evaluate(self) -> dict:
         """The deterministic actor on ``eval_shapes`` from fixed starts (seed 12345): M1, M2, collisions."""
@@ -292,11 +351,14 @@ class Trainer:
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
                 "config": self.cfg.model_dump_json(),
+                **({"discriminator": self.discriminator.checkpoint()} if self.discriminator is not None else {}),
             }
         )
 
     def _restore(self, state: dict) -> None:
         self.learner.load_state_dict(state["learner"])
+        if self.discriminator is not None:
+            self.discriminator.restore(state["discriminator"])
         self.episode, self.iteration = int(state["episode"]), int(state["iteration"])
         self.updates = int(state["updates"])
         self.wall_seconds = float(state["wall_seconds"])
