@@ -212,7 +212,7 @@ def test_cli_errors_are_one_line(tmp_path):
         text=True,
     )
     assert result.returncode == 2
-    assert result.stderr.strip() == "error: unknown method 'ppo'; choose one of lamarl, no-prior, mdr"
+    assert result.stderr.strip() == "error: unknown method 'ppo'; choose one of lamarl, no-prior, mdr, airl"
     result = subprocess.run(
         [
             sys.executable,

@@ -12,9 +12,10 @@ from lamarl.functions.api import Snapshot, snapshot_from_task
 from lamarl.functions.safety import Limits
 from lamarl.tasks.assembly import AssemblyTask
 
-# CPU time (2 s) stops a busy snippet whatever the load; the wall budget only has to outlast the child's
-# start-up on a loaded machine (with 3 s, a memory bomb under load was stopped by the wall, not by memory)
-FAST = Limits(wall_seconds=8.0, cpu_seconds=2.0, memory_mb=512)
+# The child's CPU budget is what is left after its own start-up (numpy's import alone takes ~0.5-1.5 s of CPU
+# on a loaded machine), and the wall budget must outlast a slow start: with 2 s of CPU and 3 s of wall, memory
+# bombs on a loaded machine were stopped by a timer before they reached the memory limit.
+FAST = Limits(wall_seconds=8.0, cpu_seconds=4.0, memory_mb=512)
 
 ROBOT_POLICY = '''
 def robot_policy(robot_id: int) -> np.ndarray:

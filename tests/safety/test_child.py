@@ -36,7 +36,7 @@ def test_wall_clock_kill_of_code_that_ignores_signals(snapshots):
     # one long BLAS call cannot be interrupted by the child's own alarm; with the CPU limit above the
     # wall limit only the parent's process-group kill stops it
     source = "def compute_reward():\n    a = np.ones((8000, 8000))\n    b = a @ a\n    return np.zeros((2, 30))\n"
-    limits = Limits(wall_seconds=3.0, cpu_seconds=300.0, memory_mb=4096)  # ~1 TFLOP on one thread: many seconds
+    limits = Limits(wall_seconds=6.0, cpu_seconds=300.0, memory_mb=4096)  # ~1 TFLOP on one thread: many seconds
     start = time.monotonic()
     report = check_functions(None, source, "batched", snapshots[:1], limits)
     assert time.monotonic() - start < limits.wall_seconds + 15.0  # generous for a loaded machine

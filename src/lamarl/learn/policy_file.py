@@ -19,7 +19,12 @@ POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
 SHIPPED_POLICY = POLICY_DIR / "lamarl_paper.pt"
 #: Policies trained for this package: ``shipped`` (LAMARL with the ``paper`` bundle) and
 #: ``shipped-authors`` (the ``authors`` bundle: the paper's prior with the MDR reward their code trains on).
-SHIPPED = {"shipped": SHIPPED_POLICY, "shipped-authors": POLICY_DIR / "lamarl_authors.pt"}
+SHIPPED = {
+    "shipped": SHIPPED_POLICY,
+    "shipped-authors": POLICY_DIR / "lamarl_authors.pt",
+    "shipped-mdr": POLICY_DIR / "mdr.pt",  # Table I's MDR: the authors' manual reward, no prior
+    "shipped-airl": POLICY_DIR / "airl.pt",  # Table I's AIRL: reward recovered from Mean-shift demonstrations
+}
 
 
 class PolicyError(LamarlError):
