@@ -519,3 +519,16 @@ def test_shipped_policy_quality_floor(name, meanshift_rlt):
     assert avg.m1_mean >= 0.75 * meanshift_rlt.m1_mean
     assert avg.collisions_per_step_last_100 <= 0.5  # assembled: at most one colliding pair in two steps
     assert avg.collisions_per_step <= 6.0  # entry included (Mean-shift: ~1.5)
+
+
+@pytest.mark.parametrize("name", ["shipped-mdr"])
+def test_shipped_baselines_load_with_their_training_settings(name):
+    """Table I's trained baselines ship beside LAMARL: each knows its method and runs in its task."""
+    import lamarl
+
+    policy = lamarl.load_policy(name)
+    assert policy.header["method"] == name.removeprefix("shipped-") and policy.header["episodes"] > 0
+    task = policy.make_task(n_envs=1, shapes=("R",))
+    obs, _ = task.reset(seed=0)
+    action = policy(task)
+    assert action.shape == (1, 30, 2) and torch.isfinite(action).all()

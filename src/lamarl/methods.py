@@ -6,7 +6,7 @@ Three kinds of names:
   (Mean-shift, the rule controller, random actions, a bundle's prior policy alone);
 * **trainable methods** (:data:`TRAINABLE`): what ``lamarl train --method`` learns and with which reward
   and prior (LAMARL, LAMARL without the prior, the manual-reward baseline MDR);
-* **policies**: anything else is a trained policy - ``shipped``, ``shipped-authors``, a run directory or a
+* **policies**: anything else is a trained policy - a shipped policy (``shipped``, ``shipped-authors``, ``shipped-mdr``, ``shipped-airl``), a run directory or a
   policy file - evaluated with the task settings it was trained with.
 
 Adding a method is one entry here; the CLI, the evaluation and the experiments read this table. The

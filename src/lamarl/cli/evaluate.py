@@ -14,7 +14,10 @@ from lamarl.methods import CONTROLLERS, choices
 
 
 def evaluate(
-    policy: str | None = typer.Argument(None, help="run directory, policy file, 'shipped' or 'shipped-authors'"),
+    policy: str | None = typer.Argument(
+        None,
+        help="run directory, policy file, or a shipped policy: shipped, shipped-authors, shipped-mdr, shipped-airl",
+    ),
     controller: str | None = typer.Option(
         None, "--controller", help=f"evaluate a controller instead: {choices(CONTROLLERS)}"
     ),

@@ -12,7 +12,8 @@ from lamarl.errors import ConfigError
 from lamarl.runs import default_run_dir
 
 experiment_app = typer.Typer(
-    help="The paper's experiments (compare: Table I; prompt-ablation: Table II).", no_args_is_help=True
+    help="The paper's experiments (table1 and compare: Table I; prompt-ablation: Table II; curves: Fig. 6).",
+    no_args_is_help=True,
 )
 
 
@@ -150,6 +151,61 @@ def compare_methods(
         )
     else:
         typer.echo(md.read_text())
+
+
+@experiment_app.command("table1")
+def table1(
+    out: Path = typer.Option(..., "-o", "--out", help="experiment directory (rerun the command to resume it)"),
+    methods: str = typer.Option(
+        "lamarl,meanshift,mdr,airl", "--methods", help="trainable methods, controllers or policies"
+    ),
+    seeds: str = typer.Option("0,1,2", "--seeds", help="comma list of seeds"),
+    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
+    protocol: str = typer.Option("sequential", "--protocol", help="sequential (the paper's) | per-shape"),
+    episodes: int = typer.Option(3000, "--episodes", min=1, help="training budget per trained method and seed"),
+    envs: int = typer.Option(8, "--envs", min=1, help="parallel environments in training"),
+    steps: int = typer.Option(300, "--steps", min=1, help="evaluation steps per shape"),
+    expert_pairs: int = typer.Option(1_500_000, "--expert-pairs", min=1, help="AIRL demonstrations per seed"),
+    settings: list[str] = typer.Option([], "--set", help="TrainConfig field for every run, KEY=VALUE (JSON value)"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Table I: every method on every shape from the same starts, over seeds, trained where needed."""
+    from lamarl.cli.train import _parse_set
+    from lamarl.experiments.table1 import Table1Config, run_table1
+    from lamarl.shapes import parse_shape_list
+
+    set_threads("cpu", threads)
+    train, task_fields = _parse_set(settings)
+    if task_fields:
+        raise ConfigError("table1 --set takes TrainConfig fields only (no task.KEY)")
+    try:
+        seed_list = tuple(int(x) for x in seeds.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"--seeds must be a comma list of integers, got {seeds!r}") from None
+    cfg = Table1Config(
+        methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+        seeds=seed_list,
+        shapes=tuple(parse_shape_list(shapes)),
+        protocol=protocol,
+        steps=steps,
+        episodes=episodes,
+        envs=envs,
+        expert_pairs=expert_pairs,
+        train=train,
+    )
+    doc = run_table1(cfg, out, log=lambda message: stderr.print(f"[table1] {message}"))
+    if json_out:
+        emit_json(
+            {
+                "out": str(out),
+                "table_md": str(out / "table.md"),
+                "table_json": str(out / "table.json"),
+                "avg": doc["rows"].get("Avg", {}),
+            }
+        )
+    else:
+        typer.echo((out / "table.md").read_text())
 
 
 @experiment_app.command("curves")

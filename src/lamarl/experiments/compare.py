@@ -112,6 +112,12 @@ def to_markdown(table: dict[str, list[ShapeResult]], command: str) -> str:
     for title, cell in COLUMNS.items():
         rows = [[shape, *(cell(table[m][i]) for m in methods)] for i, shape in enumerate(shapes)]
         lines += [f"### {title}", "", markdown(["shape", *methods], rows)]
+    lines.append(paper_table_markdown())
+    return "\n".join(lines)
+
+
+def paper_table_markdown() -> str:
+    """The paper's Table I, for reference beside ours."""
     paper_methods = list(PAPER_TABLE_I)
     rows = [
         [
@@ -120,12 +126,13 @@ def to_markdown(table: dict[str, list[ShapeResult]], command: str) -> str:
         ]
         for shape in PAPER_TABLE_I["LAMARL"]
     ]
-    lines += [
-        "### The paper's Table I (M1 / M2, mean (std); its Avg is over the 26 letters)",
-        "",
-        markdown(["shape", *paper_methods], rows),
-    ]
-    return "\n".join(lines)
+    return "\n".join(
+        [
+            "### The paper's Table I (M1 / M2, mean (std); its Avg is over the 26 letters)",
+            "",
+            markdown(["shape", *paper_methods], rows),
+        ]
+    )
 
 
 def write_report(table: dict[str, list[ShapeResult]], directory: Path, command: str) -> tuple[Path, Path]:

@@ -17,8 +17,8 @@ from lamarl.learn.networks import Actor
 
 POLICY_DIR = Path(__file__).resolve().parent.parent / "policies"
 SHIPPED_POLICY = POLICY_DIR / "lamarl_paper.pt"
-#: Policies trained for this package: ``shipped`` (LAMARL with the ``paper`` bundle) and
-#: ``shipped-authors`` (the ``authors`` bundle: the paper's prior with the MDR reward their code trains on).
+#: Policies trained for this package: ``shipped`` (LAMARL with the ``paper`` bundle), ``shipped-authors``
+#: (the ``authors`` bundle: the paper's prior with the MDR reward their code trains on), and the baselines.
 SHIPPED = {
     "shipped": SHIPPED_POLICY,
     "shipped-authors": POLICY_DIR / "lamarl_authors.pt",
@@ -68,7 +68,7 @@ def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
 
 
 def resolve_policy(ref: str) -> Path:
-    """``shipped`` / ``shipped-authors``, a run directory (its ``policy.pt``), or a policy file."""
+    """A name of :data:`SHIPPED`, a run directory (its ``policy.pt``), or a policy file."""
     if ref in SHIPPED:
         if not SHIPPED[ref].is_file():
             raise PolicyError(f"this installation has no {ref} policy ({SHIPPED[ref].name} missing)")

@@ -1,0 +1,188 @@
+"""Table I in one command: train what each method needs, per seed, evaluate all from the same starts, aggregate.
+
+Layout of ``out``: ``config.json``; ``runs/<method>__seed<s>/`` (one training run each, resumable);
+``experts/seed<s>/`` (AIRL's demonstrations); ``eval/seed<s>.json`` (the per-seed table); ``table.md`` and
+``table.json``. Every step skips what is already on disk, so rerunning the command resumes it; the
+aggregate is computed from the files only.
+
+Per shape and method, a cell is the mean over seeds of the per-seed mean (std) over the steps, as the paper
+reports it, and ``± h``: the half-width of the 95 % t-interval of the per-seed means across seeds (with
+one seed there is no interval).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from lamarl.errors import ConfigError
+from lamarl.methods import CONTROLLERS, TRAINABLE
+from lamarl.tables import markdown
+
+#: the reported columns: (title, result key of the mean, of the std, better is higher)
+COLUMNS = (
+    ("coverage M1", "m1_mean", "m1_std", True),
+    ("uniformity M2", "m2_mean", "m2_std", False),
+    ("colliding pairs per step", "collisions_per_step", None, False),
+)
+
+
+class Table1Config(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    methods: tuple[str, ...] = ("lamarl", "meanshift", "mdr", "airl")
+    seeds: tuple[int, ...] = (0, 1, 2)
+    shapes: tuple[str, ...]
+    protocol: Literal["per-shape", "sequential"] = "sequential"
+    steps: int = Field(300, ge=1, description="evaluation steps per shape")
+    episodes: int = Field(3000, ge=1, description="training budget of each trained method (the paper: 3000)")
+    envs: int = Field(8, ge=1)
+    expert_pairs: int = Field(1_500_000, ge=1, description="AIRL's demonstrations per seed (the paper: 1.5e6)")
+    train: dict = Field(default_factory=dict, description="further TrainConfig fields for every training run")
+
+    def check(self) -> None:
+        unknown = [
+            m
+            for m in self.methods
+            if m not in TRAINABLE and m not in CONTROLLERS and not Path(m).exists() and not m.startswith("shipped")
+        ]
+        if unknown:
+            raise ConfigError(
+                f"unknown methods {unknown}; choose trainable ({', '.join(TRAINABLE)}), controllers "
+                f"({', '.join(CONTROLLERS)}) or policies"
+            )
+
+
+def _train(cfg: Table1Config, out: Path, method: str, seed: int, log: Callable[[str], None]) -> Path:
+    """The run directory of ``method`` for ``seed``, trained (or finished) if needed."""
+    from lamarl.learn.config import TrainConfig
+    from lamarl.learn.train import Trainer
+
+    run = out / "runs" / f"{method}__seed{seed}"
+    if (run / "policy.pt").is_file():
+        return run
+    if (run / "config.json").is_file():
+        log(f"resuming {run}")
+        Trainer.resume(run).run()
+        return run
+    fields = {**cfg.train, "method": method, "episodes": cfg.episodes, "envs": cfg.envs, "seed": seed}
+    if TRAINABLE[method].needs_experts:
+        fields["experts"] = str(_experts(cfg, out, seed, TrainConfig(**{**fields, "experts": "-"})))
+    log(f"training {method}, seed {seed} -> {run}")
+    Trainer(TrainConfig(**fields), run).run()
+    return run
+
+
+def _experts(cfg: Table1Config, out: Path, seed: int, train_cfg) -> Path:
+    from lamarl.learn.experts import collect_experts, expert_spec
+
+    directory = out / "experts" / f"seed{seed}"
+    spec = expert_spec(
+        train_cfg.task,
+        controller="meanshift",
+        pairs=cfg.expert_pairs,
+        envs=cfg.envs,
+        episode_length=train_cfg.episode_length,
+        seed=seed,
+        command="lamarl experiment table1",
+    )
+    collect_experts(directory, spec)
+    return directory
+
+
+def run_table1(cfg: Table1Config, out: Path, log: Callable[[str], None] = lambda _: None) -> dict:
+    """Train, evaluate and aggregate; returns the ``table.json`` document."""
+    from lamarl.experiments.compare import compare
+
+    cfg.check()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "config.json"
+    if saved.is_file() and json.loads(saved.read_text()) != json.loads(cfg.model_dump_json()):
+        raise ConfigError(f"{out} holds a Table I run with other settings; use another -o")
+    saved.write_text(cfg.model_dump_json(indent=2))
+    (out / "eval").mkdir(exist_ok=True)
+    for seed in cfg.seeds:
+        path = out / "eval" / f"seed{seed}.json"
+        if path.is_file():
+            continue
+        refs = {m: str(_train(cfg, out, m, seed, log)) if m in TRAINABLE else m for m in cfg.methods}
+        log(f"evaluating seed {seed}")
+        table = compare(list(refs.values()), list(cfg.shapes), protocol=cfg.protocol, steps=cfg.steps, seed=seed)
+        doc = {m: [r.to_dict() for r in table[ref]] for m, ref in refs.items()}
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(doc, indent=2))
+        tmp.replace(path)
+    doc = aggregate(cfg, [json.loads((out / "eval" / f"seed{s}.json").read_text()) for s in cfg.seeds])
+    (out / "table.json").write_text(json.dumps(doc, indent=2))
+    (out / "table.md").write_text(to_markdown(doc))
+    return doc
+
+
+def t_half_width(values: list[float]) -> float | None:
+    """Half-width of the 95 % t-interval of the mean of ``values`` (None for fewer than 2)."""
+    from scipy import stats
+
+    n = len(values)
+    if n < 2:
+        return None
+    mean = sum(values) / n
+    sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+    return float(stats.t.ppf(0.975, n - 1) * sd / math.sqrt(n))
+
+
+def aggregate(cfg: Table1Config, per_seed: list[dict]) -> dict:
+    """``{"rows": {shape: {method: {column: {mean, std, ci}}}}}`` over the seeds' tables."""
+    shapes = [r["shape"] for r in per_seed[0][cfg.methods[0]]]
+    rows: dict = {}
+    for i, shape in enumerate(shapes):
+        rows[shape] = {}
+        for method in cfg.methods:
+            cells = {}
+            for title, key, std_key, _ in COLUMNS:
+                values = [seed[method][i][key] for seed in per_seed]
+                stds = [seed[method][i][std_key] for seed in per_seed] if std_key else None
+                cells[title] = {
+                    "mean": sum(values) / len(values),
+                    "std": sum(stds) / len(stds) if stds else None,
+                    "ci95": t_half_width(values),
+                    "per_seed": values,
+                }
+            rows[shape][method] = cells
+    return {"config": json.loads(cfg.model_dump_json()), "rows": rows}
+
+
+def _cell(c: dict, bold: bool) -> str:
+    text = f"{c['mean']:.3g}" + (f" ({c['std']:.2g})" if c["std"] is not None else "")
+    text += f" ± {c['ci95']:.2g}" if c["ci95"] is not None else ""
+    return f"**{text}**" if bold else text
+
+
+def to_markdown(doc: dict) -> str:
+    """One table per column, methods side by side, the best mean of each row in bold, then the paper's."""
+    from lamarl.experiments.compare import paper_table_markdown
+    from lamarl.provenance import machine
+
+    cfg = doc["config"]
+    methods = cfg["methods"]
+    lines = [
+        f"Produced by `lamarl experiment table1` ({cfg['protocol']} protocol, seeds {cfg['seeds']}, "
+        f"{cfg['episodes']} training episodes, {cfg['steps']} steps per shape) on {machine()}.",
+        "",
+        "Cells: mean (std) over the steps, averaged over the seeds, ± the 95 % t-interval across seeds.",
+        "",
+    ]
+    for title, _, _, higher in COLUMNS:
+        rows = []
+        for shape, by_method in doc["rows"].items():
+            means = [by_method[m][title]["mean"] for m in methods]
+            best = max(means) if higher else min(means)
+            rows.append([shape, *(_cell(by_method[m][title], by_method[m][title]["mean"] == best) for m in methods)])
+        lines += [f"### {title}", "", markdown(["shape", *methods], rows)]
+    lines.append(paper_table_markdown())
+    return "\n".join(lines)

@@ -1,0 +1,85 @@
+"""lamarl experiment table1: trains what each method needs per seed, resumes, aggregates across seeds."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from lamarl.cli import app
+from lamarl.experiments.table1 import t_half_width
+
+runner = CliRunner()
+TINY = [
+    "--set",
+    "episode_length=10",
+    "--set",
+    "batch_size=32",
+    "--set",
+    "updates_per_episode=1",
+    "--set",
+    "eval_steps=5",
+    "--set",
+    'eval_shapes=["R"]',
+    "--set",
+    "buffer_rows=4000",
+    "--set",
+    "expert_batch=64",
+    "--set",
+    "disc_updates=1",
+]
+
+
+def test_t_interval():
+    assert t_half_width([1.0]) is None
+    # two values 0 and 2: mean 1, sd sqrt(2), t(0.975, 1) = 12.706
+    assert t_half_width([0.0, 2.0]) == pytest.approx(12.7062 * 2**0.5 / 2**0.5, rel=1e-4)
+
+
+@pytest.mark.slow
+def test_table1_trains_evaluates_resumes_and_aggregates(tmp_path):
+    out = tmp_path / "t1"
+    args = [
+        "experiment",
+        "table1",
+        "-o",
+        str(out),
+        "--methods",
+        "mdr,meanshift,airl",
+        "--seeds",
+        "0,1",
+        "--shapes",
+        "R,L",
+        "--episodes",
+        "1",
+        "--envs",
+        "1",
+        "--steps",
+        "20",
+        "--expert-pairs",
+        "300",
+        *TINY,
+        "--json",
+    ]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    for seed in (0, 1):
+        assert (out / "runs" / f"mdr__seed{seed}" / "policy.pt").is_file()
+        assert (out / "runs" / f"airl__seed{seed}" / "policy.pt").is_file()
+        assert (out / "experts" / f"seed{seed}" / "experts.json").is_file()
+    doc = json.loads((out / "table.json").read_text())
+    assert set(doc["rows"]) == {"R", "L", "Avg"}
+    cell = doc["rows"]["Avg"]["meanshift"]["coverage M1"]
+    assert len(cell["per_seed"]) == 2 and cell["ci95"] is not None and 0 < cell["mean"] < 1
+    md = (out / "table.md").read_text()
+    assert "### coverage M1" in md and "**" in md and "The paper's Table I" in md
+    # a rerun trains nothing and gives the same table
+    stamp = (out / "runs" / "mdr__seed0" / "policy.pt").stat().st_mtime_ns
+    (out / "eval" / "seed1.json").unlink()  # as if the run had stopped before evaluating seed 1
+    again = runner.invoke(app, args)
+    assert again.exit_code == 0, again.output
+    assert (out / "runs" / "mdr__seed0" / "policy.pt").stat().st_mtime_ns == stamp
+    assert json.loads((out / "table.json").read_text())["rows"] == doc["rows"]
+    other = runner.invoke(app, [*args[:-1], "--steps", "30"])
+    assert other.exit_code != 0 and "other settings" in str(other.exception)
