@@ -4,7 +4,7 @@
 # The committed tables were computed with 2 torch threads (--threads 2); float reductions, hence the last
 # digits of a chaotic swarm's metrics, depend on the thread count.
 set -euo pipefail
-METHODS=meanshift,shipped,shipped-authors,shipped-mdr,prior
+METHODS=meanshift,shipped,shipped-authors,shipped-mdr,shipped-airl,prior
 UNSEEN=docs/shapes/star.png,docs/shapes/ring.png,docs/shapes/arrow.png,docs/shapes/zigzag.png
 for protocol in per-shape sequential; do
   lamarl experiment compare --methods "$METHODS" --shapes A..Z,plus --protocol "$protocol" --steps 300 --seed 0 \

@@ -521,7 +521,7 @@ def test_shipped_policy_quality_floor(name, meanshift_rlt):
     assert avg.collisions_per_step <= 6.0  # entry included (Mean-shift: ~1.5)
 
 
-@pytest.mark.parametrize("name", ["shipped-mdr"])
+@pytest.mark.parametrize("name", ["shipped-mdr", "shipped-airl"])
 def test_shipped_baselines_load_with_their_training_settings(name):
     """Table I's trained baselines ship beside LAMARL: each knows its method and runs in its task."""
     import lamarl
