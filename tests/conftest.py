@@ -68,3 +68,18 @@ def tmp_png(tmp_path):
         return path
 
     return write
+
+
+#: a training run of a few seconds (every TrainConfig field that sets the budget)
+TINY = dict(
+    episodes=4,
+    envs=2,
+    episode_length=10,
+    batch_size=32,
+    updates_per_episode=2,
+    eval_every=4,
+    eval_steps=10,
+    eval_shapes=("R",),
+    buffer_rows=4000,
+    checkpoint_every=2,
+)

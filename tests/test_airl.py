@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import TINY
 from typer.testing import CliRunner
 
 from lamarl.cli import app
@@ -118,22 +119,7 @@ def test_expert_collection_resumes_to_the_same_data_and_refuses_another(experts,
 
 
 def tiny_airl(experts_dir, **kw) -> TrainConfig:
-    fields = dict(
-        method="airl",
-        experts=str(experts_dir),
-        episodes=4,
-        envs=2,
-        episode_length=10,
-        batch_size=32,
-        updates_per_episode=2,
-        eval_every=4,
-        eval_steps=10,
-        eval_shapes=("R",),
-        buffer_rows=4000,
-        checkpoint_every=2,
-        expert_batch=64,
-        disc_updates=2,
-    )
+    fields = dict(TINY, method="airl", experts=str(experts_dir), expert_batch=64, disc_updates=2)
     return TrainConfig(**{**fields, **kw})
 
 

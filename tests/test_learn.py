@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY
 from typer.testing import CliRunner
 
 from lamarl.cli import app
@@ -24,18 +25,6 @@ from lamarl.learn.policy_file import PolicyError, load_policy_file
 from lamarl.learn.train import TrainConfig, Trainer, TrainingError
 
 runner = CliRunner()
-TINY = dict(
-    episodes=4,
-    envs=2,
-    episode_length=10,
-    batch_size=32,
-    updates_per_episode=2,
-    eval_every=4,
-    eval_steps=10,
-    eval_shapes=("R",),
-    buffer_rows=4000,
-    checkpoint_every=2,
-)
 
 
 def tiny(**kw) -> TrainConfig:
