@@ -47,19 +47,11 @@ def test_compare_cli_writes_tables(tmp_path):
 
 
 def test_curves_cli_plots_several_runs(tmp_path):
+    from conftest import TINY
+
     from lamarl.learn.train import TrainConfig, Trainer
 
-    tiny = dict(
-        episodes=4,
-        envs=2,
-        episode_length=10,
-        batch_size=32,
-        updates_per_episode=1,
-        eval_every=2,
-        eval_steps=5,
-        eval_shapes=("O",),
-        buffer_rows=2000,
-    )
+    tiny = dict(TINY, updates_per_episode=1, eval_every=2, eval_steps=5, eval_shapes=("O",), buffer_rows=2000)
     Trainer(TrainConfig(**tiny), tmp_path / "with").run()
     Trainer(TrainConfig(method="no-prior", **tiny), tmp_path / "without").run()
     out = tmp_path / "curves.png"

@@ -21,6 +21,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from lamarl.errors import ConfigError
+from lamarl.learn.policy_file import SHIPPED
 from lamarl.methods import CONTROLLERS, TRAINABLE
 from lamarl.tables import markdown
 
@@ -49,7 +50,7 @@ class Table1Config(BaseModel):
         unknown = [
             m
             for m in self.methods
-            if m not in TRAINABLE and m not in CONTROLLERS and not Path(m).exists() and not m.startswith("shipped")
+            if m not in TRAINABLE and m not in CONTROLLERS and not Path(m).exists() and m not in SHIPPED
         ]
         if unknown:
             raise ConfigError(

@@ -43,7 +43,8 @@ class ReplayBuffer:
         return self.filled
 
     def push(self, obs, act, prior, reward, next_obs, done, log_pi=None) -> None:
-        """Add rows: tensors ``[R, ...]`` (flatten envs x robots before calling); ``log_pi`` defaults to 0."""
+        """Add rows: tensors ``[R, ...]`` (flatten envs x robots before calling); without ``log_pi`` (every
+        method but AIRL) that column is not written and stays 0."""
         n = obs.shape[0]
         if n > self.capacity:
             raise ValueError(f"pushing {n} rows into a buffer of {self.capacity}")
@@ -55,9 +56,10 @@ class ReplayBuffer:
             (self.reward, reward),
             (self.next_obs, next_obs),
             (self.done, done),
-            (self.log_pi, torch.zeros(n) if log_pi is None else log_pi),
+            (self.log_pi, log_pi),
         ):
-            store[idx] = value.to(self.device, torch.float32)
+            if value is not None:
+                store[idx] = value.to(self.device, torch.float32)
         self.cursor = (self.cursor + n) % self.capacity
         self.filled = min(self.filled + n, self.capacity)
 

@@ -190,7 +190,7 @@ class Trainer:
                 reward.reshape(E * N),
                 next_obs.reshape(E * N, -1),
                 torch.zeros(E * N, device=task.device),
-                log_pi.reshape(E * N),
+                None if log_pi is None else log_pi.reshape(E * N),
             )
             total_reward += float(reward.mean())
             obs = next_obs
@@ -199,10 +199,10 @@ class Trainer:
             self.timing["simulation"] += (t3 - t2) + (time.perf_counter() - t4)
         return {"reward_mean": total_reward / cfg.episode_length, "noise": sigma}
 
-    def _explore(self, obs: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def _explore(self, obs: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The authors' exploration: Gaussian noise of std ``sigma`` on the actor's action, clamped to
         [-1, 1]; with probability epsilon per env and step the whole swarm acts uniformly at random.
-        Returns the action and its exploration log-density (AIRL's log pi, before the clamp)."""
+        Returns the action and, for AIRL only, its exploration log-density (log pi, before the clamp)."""
         E = obs.shape[0]
         with torch.no_grad():
             act = self.learner.actor(obs)
@@ -210,7 +210,9 @@ class Trainer:
         act = (act + noise).clamp(-1.0, 1.0)
         random_swarm = torch.rand(E, 1, 1, generator=self.generator, device=act.device) < self.cfg.epsilon
         uniform = torch.rand(act.shape, generator=self.generator, device=act.device) * 2.0 - 1.0
-        log_pi = torch.where(random_swarm[..., 0], UNIFORM_LOG_PI, gaussian_log_pi(noise, sigma))
+        log_pi = None
+        if self.discriminator is not None:
+            log_pi = torch.where(random_swarm[..., 0], UNIFORM_LOG_PI, gaussian_log_pi(noise, sigma))
         return torch.where(random_swarm, uniform, act), log_pi
 
     def train_steps(self) -> dict:
