@@ -5,10 +5,18 @@
 * a string: a normal completion whose message content is the string;
 * :func:`status` (e.g. 429, 500, 401): an error reply in OpenAI's error format;
 * :func:`delay`: wait, then answer the wrapped action (a delay longer than the client's timeout is a timeout);
-* :func:`raw`: a 200 reply with a body that is not a completion.
+* :func:`raw`: a 200 reply with a body that is not a completion;
+* :func:`cut`: a reply that stopped at the token budget (``finish_reason: "length"``);
+* :func:`endless`: a reply that never ends: chunks keep coming until the client closes the connection,
+  as a server does that ignores ``max_tokens`` or keeps generating for a client that gave up
+  (``disconnects`` records when the server noticed, and how many chunks it had sent).
 
-A ``responder(body) -> action`` serves requests once the script is used up (to route by prompt content).
-With neither, the server answers 500 "script exhausted". Every request body is kept in ``requests``.
+A request with ``"stream": true`` is answered as server-sent events, one chunk per word, with a usage chunk
+when ``stream_options.include_usage`` asks for one. ``model_id`` is the model the server reports in
+``/models`` and in its replies (``None``: it echoes the requested name); change it to swap the model behind
+an alias. A ``responder(body) -> action`` serves requests once the script is used up (to route by prompt
+content). With neither, the server answers 500 "script exhausted". Every request body is kept in
+``requests``.
 """
 
 from __future__ import annotations
@@ -53,14 +61,53 @@ def raw(body: str, code: int = 200) -> Raw:
     return Raw(body, code)
 
 
-def completion(text: str, model: str, prompt_tokens: int = 100, completion_tokens: int | None = None) -> dict:
+@dataclass
+class Cut:
+    text: str
+
+
+@dataclass
+class Endless:
+    chunk_delay_s: float = 0.02
+
+
+def cut(text: str) -> Cut:
+    return Cut(text)
+
+
+def endless(chunk_delay_s: float = 0.02) -> Endless:
+    return Endless(chunk_delay_s)
+
+
+def _chunk(model: str, content: str | None = None, finish: str | None = None, usage: dict | None = None) -> bytes:
+    choices = (
+        []
+        if usage is not None
+        else [{"index": 0, "delta": {"content": content} if content else {}, "finish_reason": finish}]
+    )
+    event = {
+        "id": "chatcmpl-scripted",
+        "object": "chat.completion.chunk",
+        "created": int(time.time()),
+        "model": model,
+        "system_fingerprint": "fp_scripted",
+        "choices": choices,
+    }
+    if usage is not None:
+        event["usage"] = usage
+    return f"data: {json.dumps(event)}\n\n".encode()
+
+
+def completion(
+    text: str, model: str, prompt_tokens: int = 100, completion_tokens: int | None = None, finish: str = "stop"
+) -> dict:
     return {
         "id": "chatcmpl-scripted",
         "object": "chat.completion",
         "created": int(time.time()),
         "model": model,
         "system_fingerprint": "fp_scripted",
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": "stop"}],
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": text}, "finish_reason": finish}],
         "usage": {
             "prompt_tokens": prompt_tokens,
             "completion_tokens": completion_tokens if completion_tokens is not None else max(1, len(text) // 4),
@@ -83,6 +130,8 @@ class ScriptedServer:
         self.api_key = api_key
         self.requests: list[dict] = []
         self.headers: list[dict] = []
+        self.model_id: str | None = None
+        self.disconnects: list[dict] = []  # endless replies the client closed: {"chunks", "noticed_s"}
         self._lock = threading.Lock()
         server = self
 
@@ -105,9 +154,38 @@ class ScriptedServer:
                 except (BrokenPipeError, ConnectionResetError):  # the client gave up (timeout test)
                     pass
 
+            def _stream(
+                self, model: str, words: list[str] | None, finish: str, body: dict, delay_s: float = 0.0
+            ) -> None:
+                """Server-sent events; ``words`` None: endless, until the client leaves."""
+                try:
+                    self.send_response(200)
+                    self.send_header("content-type", "text/event-stream")
+                    self.send_header("connection", "close")
+                    self.end_headers()
+                    self.close_connection = True
+                    t0, sent = time.monotonic(), 0
+                    while words is None or sent < len(words):
+                        word = "tok " if words is None else words[sent] + (" " if sent + 1 < len(words) else "")
+                        self.wfile.write(_chunk(model, word))
+                        self.wfile.flush()
+                        sent += 1
+                        if delay_s:
+                            time.sleep(delay_s)
+                    self.wfile.write(_chunk(model, finish=finish))
+                    if (body.get("stream_options") or {}).get("include_usage"):
+                        usage = {"prompt_tokens": 100, "completion_tokens": sent, "total_tokens": 100 + sent}
+                        self.wfile.write(_chunk(model, usage=usage))
+                    self.wfile.write(b"data: [DONE]\n\n")
+                    self.wfile.flush()
+                except (BrokenPipeError, ConnectionResetError):
+                    with server._lock:
+                        server.disconnects.append({"chunks": sent, "noticed_s": time.monotonic() - t0})
+
             def do_GET(self) -> None:
                 if self.path.rstrip("/").endswith("/models"):
-                    self._send(200, json.dumps({"object": "list", "data": [{"id": "scripted", "object": "model"}]}))
+                    entry = {"id": server.model_id or "scripted", "object": "model", "owned_by": "scripted"}
+                    self._send(200, json.dumps({"object": "list", "data": [entry]}))
                 else:
                     self._send(404, json.dumps({"error": {"message": "not found"}}))
 
@@ -133,13 +211,24 @@ class ScriptedServer:
                 while isinstance(action, Delay):
                     time.sleep(action.seconds)
                     action = action.then
+                model = server.model_id or body.get("model", "scripted")
+                streamed = bool(body.get("stream"))
                 if isinstance(action, Status):
                     err = {"error": {"message": action.message, "type": "scripted", "code": action.code}}
                     self._send(action.code, json.dumps(err), action.headers)
                 elif isinstance(action, Raw):
                     self._send(action.code, action.body)
+                elif isinstance(action, Endless):
+                    if not streamed:  # an unstreamed endless reply: hold the request, never answer
+                        time.sleep(3600)
+                    self._stream(model, None, "length", body, action.chunk_delay_s)
+                elif streamed:
+                    text, finish = (action.text, "length") if isinstance(action, Cut) else (str(action), "stop")
+                    self._stream(model, text.split(" "), finish, body)
+                elif isinstance(action, Cut):
+                    self._send(200, json.dumps(completion(action.text, model, finish="length")))
                 else:
-                    self._send(200, json.dumps(completion(str(action), body.get("model", "scripted"))))
+                    self._send(200, json.dumps(completion(str(action), model)))
 
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True

@@ -86,7 +86,7 @@ def test_5xx_retries_are_bounded():
 def test_timeout_is_a_clear_bounded_error():
     fast = RetryPolicy(max_attempts=2, base_delay_s=0.01)
     with ScriptedServer([delay(1.0, "late"), delay(1.0, "late")]) as srv:
-        with pytest.raises(LLMTimeout, match="within 0.3 s"):
+        with pytest.raises(LLMTimeout, match="silent for 0.3 s"):
             client(srv, timeout_s=0.3, retry=fast).complete(request())
         assert len(srv.requests) == 2
 
@@ -117,7 +117,7 @@ def test_refused_request_and_unusable_bodies():
             raw('{"choices": []}'),
         ]
     ) as srv:
-        c = client(srv, retry=RetryPolicy(max_attempts=1))
+        c = client(srv, retry=RetryPolicy(max_attempts=1), stream=False)
         with pytest.raises(LLMRequestError, match="model not found"):
             c.complete(request())
         with pytest.raises(LLMServerError, match="unusable"):

@@ -129,7 +129,7 @@ def test_a_run_stopped_before_any_trial_reports_no_result_not_zero_percent(tmp_p
         with pytest.raises(BudgetExceeded):
             run_prompt_ablation(recorder(out, srv.url, max_requests=1), out, config, judge=judge, checker=checker)
     table = (out / "table.md").read_text()
-    assert "0.0 %" not in table.split("| paper |")[1] and "no trial completed" in table
+    assert "0.0 %" not in table.split("| paper |")[1] and "no finished trial" in table
     assert json.loads((out / "table.json").read_text())["rows"][0]["success_rate"] is None
 
 

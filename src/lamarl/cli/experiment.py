@@ -7,7 +7,20 @@ from pathlib import Path
 import typer
 
 from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
-from lamarl.cli.generate import BaseUrlOpt, CacheDirOpt, ModelOpt, ReplayOpt, TimeoutOpt
+from lamarl.cli.generate import (
+    BaseUrlOpt,
+    CacheDirOpt,
+    LLMSeedOpt,
+    MaxContextOpt,
+    MaxSecondsOpt,
+    MaxTokensOpt,
+    ModelOpt,
+    NoStreamOpt,
+    ReplayOpt,
+    RetriesOpt,
+    TemperatureOpt,
+    TimeoutOpt,
+)
 from lamarl.errors import ConfigError
 from lamarl.runs import default_run_dir
 
@@ -31,7 +44,13 @@ def prompt_ablation(
     ),
     max_repairs: int = typer.Option(2, "--max-repairs", min=0, max=10),
     conditions: str = typer.Option("full,no_api,no_cot,no_api_no_cot", "--conditions", help="comma-separated subset"),
-    temperature: float | None = typer.Option(None, "--temperature"),
+    temperature: float = TemperatureOpt,
+    seed: int = LLMSeedOpt,
+    max_tokens: int | None = MaxTokensOpt,
+    max_seconds: float = MaxSecondsOpt,
+    max_context: int | None = MaxContextOpt,
+    retries: int = RetriesOpt,
+    no_stream: bool = NoStreamOpt,
     price_prompt: float | None = typer.Option(
         None, "--price-prompt", help="USD per million prompt tokens (cost column)"
     ),
@@ -44,7 +63,11 @@ def prompt_ablation(
     ),
     json_out: bool = JsonOpt,
 ) -> None:
-    """Success rate of function generation with and without CoT / basic APIs, judged automatically."""
+    """Success rate of function generation with and without CoT / basic APIs, judged automatically.
+
+    Exits with code 1 when trials were lost (server errors, time budgets): the table is written, and a
+    rerun fills the lost trials in."""
+    from lamarl.cli.progress import LLMProgress
     from lamarl.experiments.prompt_ablation import AblationConfig, run_prompt_ablation
     from lamarl.llm.recording import open_client
 
@@ -56,6 +79,9 @@ def prompt_ablation(
         max_repairs=max_repairs,
         conditions=tuple(c.strip() for c in conditions.split(",") if c.strip()),
         temperature=temperature,
+        seed=seed,
+        max_tokens=max_tokens,
+        max_seconds=max_seconds,
         price_prompt_per_mtok=price_prompt,
         price_completion_per_mtok=price_completion,
     )
@@ -68,18 +94,31 @@ def prompt_ablation(
         replay=replay,
         cache_dir=cache_dir,
         max_requests=max_requests or config.max_requests(),
+        max_context=max_context,
+        retries=retries,
+        stream=not no_stream,
     )
 
     def progress(record: dict) -> None:
-        mark = "ok" if record["success"] else ("judged: fail" if record["generated"] else "no bundle")
-        stderr.print(f"{record['condition']:>14s} trial {record['trial']:4d}: {mark}")
+        if record.get("lost"):
+            mark = f"lost ({record['error']})"
+        else:
+            mark = "ok" if record["success"] else ("judged: fail" if record["generated"] else "no bundle")
+        stderr.print(f"{record['condition']:>14s} trial {record['trial']:4d}: {mark}", highlight=False)
 
-    report = run_prompt_ablation(client, out, config, progress=None if json_out else progress)
+    with LLMProgress(stderr, every=30.0) as llm_progress:
+        report = run_prompt_ablation(client, out, config, progress=progress, llm_progress=llm_progress)
     if json_out:
         emit_json(report.to_dict())
     else:
         typer.echo(report.markdown())
         stderr.print(f"tables: {report.files['markdown']}, {report.files['json']}")
+    if report.unfinished:
+        stderr.print(
+            f"[red]{report.unfinished} trial(s) have no result[/red] (lost to server errors or their time budget: "
+            f"{report.files['lost']}); rerun the same command to fill them in"
+        )
+        raise typer.Exit(1)
 
 
 @experiment_app.command("compare")

@@ -3,7 +3,12 @@
 The bundle directory is also the run directory: ``policy.py``, ``reward.py``, ``bundle.json`` (what
 ``lamarl train --functions DIR`` reads) plus ``llm/requests.jsonl`` (every request and reply),
 ``llm/rounds.jsonl`` (this run's stages and repair rounds) and ``llm/cache/`` (the replies, so
-``--replay`` reruns the generation offline and identically).
+``--replay`` reruns the generation offline and identically; a replay writes its own log and transcript
+under ``llm/replays/<time>/``, leaving the recorded ones as they were).
+
+Every request is bounded: a completion budget per stage (``--max-tokens``), a silence limit
+(``--timeout``), the generation's wall clock (``--max-seconds``) and the model's context (``--max-context``
+or what the server reports). Progress goes to stderr; ``--json`` prints a document on failure too.
 """
 
 from __future__ import annotations
@@ -23,7 +28,24 @@ BaseUrlOpt = typer.Option(
 )
 ReplayOpt = typer.Option(False, "--replay", help="answer every request from the cache (offline); a miss is an error")
 CacheDirOpt = typer.Option(None, "--cache-dir", help="reply cache (default <out>/llm/cache)")
-TimeoutOpt = typer.Option(120.0, "--timeout", min=0.1, help="seconds to wait for one reply")
+TimeoutOpt = typer.Option(
+    45.0, "--timeout", min=0.1, help="longest silence (s): waiting for the first token, or between two"
+)
+MaxTokensOpt = typer.Option(
+    None, "--max-tokens", min=1, help="completion budget of every request (default per stage: 1536-4096 tokens)"
+)
+MaxSecondsOpt = typer.Option(1200.0, "--max-seconds", min=1.0, help="wall-clock budget of one generation (s)")
+MaxContextOpt = typer.Option(
+    None, "--max-context", min=256, help="the model's context in tokens (default: what the server reports)"
+)
+RetriesOpt = typer.Option(
+    1, "--retries", min=0, max=10, help="further attempts after a failed one (a timeout only if time allows)"
+)
+NoStreamOpt = typer.Option(
+    False, "--no-stream", help="ask for whole replies (a server that cannot stream; a timeout cannot stop it)"
+)
+TemperatureOpt = typer.Option(1.0, "--temperature", min=0.0, help="sampling temperature, sent explicitly")
+LLMSeedOpt = typer.Option(0, "--seed", min=0, help="sampling seed sent to the server (plus the sample index)")
 
 
 def generate(
@@ -44,17 +66,23 @@ def generate(
     max_repairs: int = typer.Option(2, "--max-repairs", min=0, max=10, help="repair rounds K"),
     mode: str | None = typer.Option(None, "--mode", help="robot | batched (default: the task's)"),
     sample: int = typer.Option(0, "--sample", min=0, help="sample index: another value asks for a fresh sample"),
-    temperature: float | None = typer.Option(
-        None, "--temperature", help="sampling temperature (ignored by reasoning models)"
-    ),
+    temperature: float = TemperatureOpt,
+    seed: int = LLMSeedOpt,
     replay: bool = ReplayOpt,
     cache_dir: Path | None = CacheDirOpt,
     timeout: float = TimeoutOpt,
+    max_tokens: int | None = MaxTokensOpt,
+    max_seconds: float = MaxSecondsOpt,
+    max_context: int | None = MaxContextOpt,
+    retries: int = RetriesOpt,
+    no_stream: bool = NoStreamOpt,
     max_requests: int = typer.Option(20, "--max-requests", min=1, help="budget: live requests"),
     max_total_tokens: int | None = typer.Option(None, "--max-total-tokens", min=1, help="budget: tokens"),
     json_out: bool = JsonOpt,
 ) -> None:
     """Generate a prior policy and a sparse reward with an LLM, check them, write a function bundle."""
+    from lamarl.cli.progress import LLMProgress
+    from lamarl.errors import LamarlError
     from lamarl.llm.pipeline import FunctionGenerator, GenerationFailed, GenerationOptions
     from lamarl.llm.recording import open_client
     from lamarl.llm.tasks import get_task
@@ -69,25 +97,48 @@ def generate(
         mode=mode,
         sample=sample,
         temperature=temperature,
+        seed=seed,
+        max_tokens=max_tokens,
+        max_seconds=max_seconds,
     )
     out = out or default_run_dir(task, "generate", sample)
-    client = open_client(
-        model or "",
-        out,
-        base_url=base_url,
-        timeout_s=timeout,
-        replay=replay,
-        cache_dir=cache_dir,
-        max_requests=max_requests,
-        max_tokens=max_total_tokens,
-    )
+    failure_doc = {"status": "aborted", "stage": None, "out": str(out)}
+    try:
+        client = open_client(
+            model or "",
+            out,
+            base_url=base_url,
+            timeout_s=timeout,
+            replay=replay,
+            cache_dir=cache_dir,
+            max_requests=max_requests,
+            max_tokens=max_total_tokens,
+            max_context=max_context,
+            retries=retries,
+            stream=not no_stream,
+        )
+    except LamarlError as exc:
+        if json_out:
+            emit_json({**failure_doc, "error": f"{type(exc).__name__}: {exc}"})
+        raise
     human = None
     if review == "human":
         from lamarl.cli.review import TerminalReviewer
 
         human = TerminalReviewer()
-    result = FunctionGenerator(client, definition, options, human=human).run(out)
-    doc = {**result.to_dict(), "budget": client.budget.usage(), "log": str(client.log_path)}
+    transcript = client.log_path.parent / "rounds.jsonl" if replay else None
+    files = {"log": str(client.log_path)}
+    with LLMProgress(stderr) as progress:
+        generator = FunctionGenerator(client, definition, options, human=human, progress=progress)
+        try:
+            result = generator.run(out, transcript=transcript)
+        except LamarlError as exc:
+            partial = getattr(exc, "result", None)
+            if json_out:
+                doc = partial.to_dict() if partial is not None else {**failure_doc, "error": str(exc)}
+                emit_json({**doc, "budget": client.budget.usage(), **files})
+            raise
+    doc = {**result.to_dict(), "budget": client.budget.usage(), **files}
     if json_out:
         emit_json(doc)
     elif result.ok:
@@ -98,7 +149,15 @@ def generate(
         )
         stderr.print(f"next: lamarl functions check {result.bundle_dir}; lamarl train --functions {result.bundle_dir}")
     if not result.ok:
-        raise GenerationFailed(f"{result.failure} (transcript: {result.transcript}; log: {client.log_path})")
+        raise GenerationFailed(
+            f"{describe_stage(result.stage)}: {result.failure} (transcript: {result.transcript}; log: {client.log_path})"
+        )
+
+
+def describe_stage(tag: str | None) -> str:
+    from lamarl.llm.pipeline import stage_name
+
+    return "generation failed" if tag is None else f"generation failed at {stage_name(tag)}"
 
 
 def register(app: typer.Typer) -> None:

@@ -8,7 +8,8 @@ reference. The paper ran the authors' protocol (one generation call, one review 
 default here; ``protocol="stages"`` measures our pipeline with its repair loop instead.
 
 Layout of ``out_dir``: ``config.json``, ``results.jsonl`` (one line per finished trial, appended as trials
-finish; a rerun skips what it lists), ``trials/<condition>/<trial>/`` (bundle and transcript),
+finish; a rerun skips what it lists), ``lost.jsonl`` (trials lost to a server error or their time budget,
+with the work they cost; a rerun retries them), ``trials/<condition>/<trial>/`` (bundle and transcript),
 ``llm/requests.jsonl`` and ``llm/cache/`` (shared by all trials), ``table.md`` and ``table.json``.
 
 Generation runs in ``concurrency`` threads (the LLM calls dominate); judging runs in the calling thread,
@@ -66,7 +67,10 @@ class AblationConfig(BaseModel):
     protocol: Literal["stages", "official"] = "official"
     max_repairs: int = Field(2, ge=0, le=10)
     conditions: tuple[str, ...] = tuple(CONDITIONS)
-    temperature: float | None = None
+    temperature: float | None = Field(1.0, ge=0, description="sent with every request (the authors': 1)")
+    seed: int = Field(0, ge=0, description="sampling seed: seed + trial")
+    max_tokens: int | None = Field(None, ge=1, description="completion budget per request (None: per stage)")
+    max_seconds: float = Field(1200.0, gt=0, description="wall-clock budget of one trial (s)")
     task: str = "assembly"
     price_prompt_per_mtok: float | None = Field(None, description="USD per million prompt tokens (cost column)")
     price_completion_per_mtok: float | None = None
@@ -86,6 +90,8 @@ class AblationConfig(BaseModel):
             "protocol": self.protocol,
             "max_repairs": self.max_repairs,
             "temperature": self.temperature,
+            "seed": self.seed,
+            "max_tokens": self.max_tokens,
             "task": self.task,
         }
 
@@ -113,15 +119,19 @@ class ConditionRow:
     label: str
     trials: int
     successes: int
-    success_rate: float | None  # None: no trial of this condition completed
-    ci_low: float
-    ci_high: float
+    success_rate: float | None  # None: no trial of this condition finished
+    ci_low: float | None
+    ci_high: float | None
     generated: int  # trials that produced a checked bundle
     review_passed: int  # trials whose LLM review accepted both functions
     prompt_tokens: int
     completion_tokens: int
     cost_usd: float | None
     paper_success_rate: float | None
+    lost: int = 0  # trials lost (server errors, time budget); not in ``trials``
+    abandoned_requests: int = 0  # requests given up (timeouts, dropped streams), finished and lost trials
+    abandoned_tokens: int = 0
+    abandoned_seconds: float = 0.0
 
 
 @dataclass
@@ -132,11 +142,17 @@ class AblationReport:
     out_dir: str = ""
     files: dict = field(default_factory=dict)
 
+    @property
+    def unfinished(self) -> int:
+        """Trials of the configuration that have no result (lost, in this run or before)."""
+        return sum(r.lost for r in self.rows)
+
     def to_dict(self) -> dict:
         return {
             "rows": [asdict(r) for r in self.rows],
             "config": self.config,
             "incomplete": self.incomplete,
+            "unfinished": self.unfinished,
             "out_dir": self.out_dir,
             "files": self.files,
         }
@@ -155,6 +171,8 @@ class AblationReport:
             "bundles",
             "review passed",
             "tokens (prompt / completion)",
+            "abandoned (requests / tokens / s)",
+            "lost trials",
             "cost (USD)",
             "paper",
         ]
@@ -162,8 +180,9 @@ class AblationReport:
         for r in self.rows:
             cost = "n/a" if r.cost_usd is None else f"{r.cost_usd:.2f}"
             paper = "" if r.paper_success_rate is None else f"{100 * r.paper_success_rate:.1f} %"
-            if r.success_rate is None:  # a failed trial is no result, not 0 %
-                rows.append([r.label, "0", "no trial completed", "-", "-", "-", "-", "-", paper])
+            abandoned = f"{r.abandoned_requests} / {r.abandoned_tokens:,} / {r.abandoned_seconds:.0f}"
+            if r.success_rate is None:  # a lost trial is no result, not 0 %
+                rows.append([r.label, "0", "no finished trial", "-", "-", "-", "-", abandoned, str(r.lost), "-", paper])
                 continue
             rows.append(
                 [
@@ -174,6 +193,8 @@ class AblationReport:
                     str(r.generated),
                     str(r.review_passed),
                     f"{r.prompt_tokens:,} / {r.completion_tokens:,}",
+                    abandoned,
+                    str(r.lost),
                     cost,
                     paper,
                 ]
@@ -182,9 +203,23 @@ class AblationReport:
         if self.incomplete:
             lines += [
                 "",
-                f"{self.incomplete} trial(s) lost to transient server errors; rerun the command to fill them in.",
+                f"{self.incomplete} trial(s) lost to server errors or their time budget in this run (lost.jsonl); "
+                "rerun the command to fill them in.",
             ]
         return "\n".join(lines) + "\n"
+
+
+def _read_lost(path: Path) -> dict[tuple[str, int], list[dict]]:
+    """Every lost attempt at a trial (a trial finished since still counts what its losses cost)."""
+    lost: dict[tuple[str, int], list[dict]] = {}
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            lost.setdefault((rec["condition"], int(rec["trial"])), []).append(rec)
+    return lost
 
 
 def _read_results(path: Path) -> dict[tuple[str, int], dict]:
@@ -217,15 +252,23 @@ def _trial_record(condition: str, trial: int, result: GenerationResult, verdict)
     }
 
 
-def summarize(records: dict[tuple[str, int], dict], config: AblationConfig) -> list[ConditionRow]:
+def summarize(
+    records: dict[tuple[str, int], dict], config: AblationConfig, lost: dict | None = None
+) -> list[ConditionRow]:
+    """One row per condition. Tokens and cost count the finished trials and the lost attempts: a trial
+    lost to a timeout cost what the server generated for it."""
     rows = []
+    lost = lost or {}
     for condition in config.conditions:
         recs = [r for (c, t), r in sorted(records.items()) if c == condition and t < config.trials]
+        losses = [x for (c, t), xs in sorted(lost.items()) if c == condition and t < config.trials for x in xs]
+        open_losses = {(c, t) for (c, t) in lost if c == condition and t < config.trials and (c, t) not in records}
         n = len(recs)
         k = sum(r["success"] for r in recs)
-        lo, hi = wilson_interval(k, n)
-        pt = sum(r["usage"].get("prompt_tokens", 0) for r in recs)
-        ct = sum(r["usage"].get("completion_tokens", 0) for r in recs)
+        lo, hi = wilson_interval(k, n) if n else (None, None)
+        usages = [r["usage"] for r in recs] + [x["usage"] for x in losses]
+        pt = sum(u.get("prompt_tokens", 0) for u in usages)
+        ct = sum(u.get("completion_tokens", 0) for u in usages)
         cost = None
         if config.price_prompt_per_mtok is not None and config.price_completion_per_mtok is not None:
             cost = (pt * config.price_prompt_per_mtok + ct * config.price_completion_per_mtok) / 1e6
@@ -244,6 +287,10 @@ def summarize(records: dict[tuple[str, int], dict], config: AblationConfig) -> l
                 completion_tokens=ct,
                 cost_usd=cost,
                 paper_success_rate=PAPER_SUCCESS.get(condition) if config.task == "assembly" else None,
+                lost=len(open_losses),
+                abandoned_requests=sum(u.get("abandoned_requests", 0) for u in usages),
+                abandoned_tokens=sum(u.get("abandoned_tokens", 0) for u in usages),
+                abandoned_seconds=round(sum(u.get("abandoned_seconds", 0.0) for u in usages), 1),
             )
         )
     return rows
@@ -258,8 +305,10 @@ def run_prompt_ablation(
     checker: Checker | None = None,
     task: TaskDefinition | None = None,
     progress: Callable[[dict], None] | None = None,
+    llm_progress: Callable[[dict, str], None] | None = None,
 ) -> AblationReport:
-    """Run (or resume) the ablation and write ``table.md`` / ``table.json``; returns the report."""
+    """Run (or resume) the ablation and write ``table.md`` / ``table.json``; returns the report.
+    ``progress(record)`` is called per finished trial, ``llm_progress(event, label)`` per LLM event."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     definition = task or get_task(config.task)
@@ -272,7 +321,9 @@ def run_prompt_ablation(
             )
     config_path.write_text(json.dumps({"identity": config.identity(), "config": config.model_dump()}, indent=2) + "\n")
     results_path = out / "results.jsonl"
+    lost_path = out / "lost.jsonl"
     records = _read_results(results_path)
+    lost = _read_lost(lost_path)
     todo = [(c, t) for c in config.conditions for t in range(config.trials) if (c, t) not in records]
     if judge is None:
         from lamarl.functions.judge import Judge
@@ -289,11 +340,16 @@ def run_prompt_ablation(
             max_repairs=config.max_repairs,
             sample=trial,
             temperature=config.temperature,
+            seed=config.seed,
+            max_tokens=config.max_tokens,
+            max_seconds=config.max_seconds,
         )
         trial_dir = out / "trials" / condition / f"{trial:04d}"
         if trial_dir.exists():  # left by an interrupted run: start this trial afresh (replies are cached)
             shutil.rmtree(trial_dir)
-        return generate(client, definition, trial_dir, options, checker=checker)
+        label = f"{condition} trial {trial}"
+        events = None if llm_progress is None else (lambda event: llm_progress(event, label))
+        return generate(client, definition, trial_dir, options, checker=checker, progress=events)
 
     incomplete = 0
     with ThreadPoolExecutor(max_workers=config.concurrency) as pool:
@@ -309,8 +365,20 @@ def run_prompt_ablation(
                     condition, trial = pending.pop(future)
                     try:
                         result = future.result()
-                    except TRANSIENT_ERRORS:
+                    except TRANSIENT_ERRORS as exc:
                         incomplete += 1
+                        partial = getattr(exc, "result", None)
+                        loss = {
+                            "condition": condition,
+                            "trial": trial,
+                            "error": f"{type(exc).__name__}: {exc}",
+                            "stage": getattr(partial, "stage", None),
+                            "usage": getattr(partial, "usage", None) or {},
+                        }
+                        lost.setdefault((condition, trial), []).append(loss)
+                        append_jsonl(lost_path, loss)
+                        if progress:
+                            progress({**loss, "lost": True})
                         continue
                     with AST_LOCK:  # compiling the candidate parses it beside the generating threads
                         verdict = judge.judge_bundle(result.bundle_dir) if result.ok else None
@@ -322,16 +390,17 @@ def run_prompt_ablation(
         finally:
             for future in pending:
                 future.cancel()
-            report = _write_report(out, records, config, incomplete)
+            report = _write_report(out, records, config, incomplete, lost)
     return report
 
 
-def _write_report(out: Path, records: dict, config: AblationConfig, incomplete: int) -> AblationReport:
-    report = AblationReport(summarize(records, config), config.model_dump(), incomplete, str(out))
+def _write_report(out: Path, records: dict, config: AblationConfig, incomplete: int, lost: dict) -> AblationReport:
+    report = AblationReport(summarize(records, config, lost), config.model_dump(), incomplete, str(out))
     report.files = {
         "markdown": str(out / "table.md"),
         "json": str(out / "table.json"),
         "results": str(out / "results.jsonl"),
+        "lost": str(out / "lost.jsonl"),
     }
     (out / "table.md").write_text(report.markdown(), encoding="utf-8")
     (out / "table.json").write_text(json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8")

@@ -2,13 +2,16 @@
 :mod:`lamarl.llm.recording`).
 
 * :class:`OpenAICompatibleClient` talks to any OpenAI-compatible server (OpenAI, vLLM, Ollama, llama.cpp's
-  server, LM Studio) through the ``openai`` SDK, with an explicit timeout and bounded retries with backoff
-  on 429/5xx/timeouts/connection errors. The SDK's own retries are off so that every attempt is ours to
-  count and the loop provably ends.
+  server, LM Studio) through the ``openai`` SDK. It streams by default: a silence longer than the timeout,
+  the request's wall-clock limit or a reply running past its token budget closes the stream, so the server
+  sees the client leave and stops generating (llama.cpp keeps generating a non-streamed request nobody
+  waits for). Retries are bounded and explicit; a timeout is retried only when the stream was closed and
+  the time left allows a whole new attempt. The SDK's own retries are off so that every attempt is ours
+  to count; the work of failed attempts is reported (:class:`Abandoned`).
 * :class:`ScriptedClient` replays scripted replies (strings, callables, exceptions): the fake for tests.
 A cache key is the SHA-256 of the canonical JSON of what determines a reply: model, messages, sampling
-options and ``sample`` (which tells repeated samples of one prompt apart). The server address and the API
-key are not part of it: a model name identifies the model, and replay needs no server.
+options, ``sample`` (which tells repeated samples of one prompt apart) and, when known, the server's
+identity (its address and what it reports about the model: a local server answers to any alias).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -32,8 +35,25 @@ DEFAULT_BASE_URL = "https://api.openai.com/v1"
 
 
 # ---------------------------------------------------------------------------------------------- errors
+@dataclass
+class Abandoned:
+    """Work a server did for attempts that produced no usable reply: requests, the tokens received before
+    giving up (streamed chunks, so an estimate when the server reports none) and seconds waited."""
+
+    requests: int = 0
+    tokens: int = 0
+    seconds: float = 0.0
+
+    def add(self, other: Abandoned) -> None:
+        self.requests += other.requests
+        self.tokens += other.tokens
+        self.seconds += other.seconds
+
+
 class LLMError(LamarlError):
-    """Base class of the errors of talking to an LLM server."""
+    """Base class of the errors of talking to an LLM server; ``abandoned`` is the work of its attempts."""
+
+    abandoned: Abandoned | None = None
 
 
 class LLMUnreachable(LLMError):
@@ -46,6 +66,11 @@ class LLMAuthError(LLMError):
 
 class LLMRequestError(LLMError):
     """The server refused the request itself (400/404/422): wrong model name, unsupported option, ..."""
+
+
+class LLMContextError(LLMRequestError):
+    """The prompt plus the completion budget does not fit the model's context (found before sending, or the
+    server said so)."""
 
 
 class LLMTimeout(LLMError):
@@ -118,8 +143,11 @@ def prompt_hash(messages: Sequence[Message]) -> str:
 @dataclass(frozen=True)
 class ChatRequest:
     """One chat completion request. ``sample`` tells independent samples of one prompt apart (trials) and
-    ``attempt`` re-asks of the same messages; both are part of the cache key but not sent. ``tag`` names
-    the pipeline stage in logs and is not part of the key."""
+    ``attempt`` re-asks of the same messages; both are part of the cache key but not sent. ``server`` (the
+    server's identity, set by the recorder) is part of the key when known. ``tag`` names the pipeline
+    stage in logs, ``timeout_s`` is the most this request may take, retries included (the generation's
+    time left), and ``progress(tokens, seconds)`` is called as chunks arrive; none of these three is part
+    of the key."""
 
     model: str
     messages: tuple[Message, ...]
@@ -129,6 +157,9 @@ class ChatRequest:
     sample: int = 0
     attempt: int = 0
     tag: str = ""
+    server: str = ""
+    timeout_s: float | None = None
+    progress: Callable[[int, float], None] | None = field(default=None, compare=False, repr=False)
 
     def options(self) -> dict:
         return {"temperature": self.temperature, "max_tokens": self.max_tokens, "seed": self.seed}
@@ -142,6 +173,8 @@ class ChatRequest:
         }
         if self.attempt:  # a re-ask of the same messages (official protocol) must not hit the first reply
             body["attempt"] = self.attempt
+        if self.server:
+            body["server"] = self.server
         return sha256_text(canonical_json(body))
 
 
@@ -152,10 +185,14 @@ class ChatReply:
     prompt_tokens: int = 0
     completion_tokens: int = 0
     finish_reason: str | None = None
-    latency_s: float = 0.0
+    latency_s: float = 0.0  # from the first attempt's start to this reply, backoff included
     attempts: int = 1
     system_fingerprint: str | None = None
     cached: bool = False
+    tokens_estimated: bool = False  # the server reported no usage: completion tokens are streamed chunks
+    abandoned_requests: int = 0  # failed attempts before this reply
+    abandoned_tokens: int = 0
+    abandoned_s: float = 0.0
 
     @property
     def total_tokens(self) -> int:
@@ -184,7 +221,7 @@ class RetryPolicy(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    max_attempts: int = Field(4, ge=1)
+    max_attempts: int = Field(2, ge=1)
     base_delay_s: float = Field(0.5, ge=0)
     max_delay_s: float = Field(8.0, ge=0)
     retry_after_cap_s: float = Field(30.0, ge=0)
@@ -210,11 +247,34 @@ def _retry_after(exc) -> float | None:
     return None
 
 
+#: words of the servers' "prompt too long" errors (OpenAI, vLLM, llama.cpp, Ollama, LM Studio)
+_CONTEXT_WORDS = ("context length", "context size", "context window", "maximum context", "n_ctx", "too many tokens")
+#: a reply may run this many chunks past its token budget before the client closes it (servers that count
+#: a few tokens differently from chunks stop by themselves first)
+_BUDGET_SLACK = 16
+
+
+class _Stop(Exception):
+    """Internal: the client closed a stream (``why``: "deadline" or "budget")."""
+
+    def __init__(self, why: str) -> None:
+        self.why = why
+
+
+class _Failure(Exception):
+    """Internal: one failed attempt; ``retry`` says whether another attempt may help."""
+
+    def __init__(self, error: Exception, retry: bool) -> None:
+        self.error, self.retry = error, retry
+
+
 class OpenAICompatibleClient:
     """Chat completions against an OpenAI-compatible server.
 
     ``base_url`` defaults to ``$OPENAI_BASE_URL``, then OpenAI's; ``api_key`` to ``$OPENAI_API_KEY``. Local
     servers ignore the key, so a placeholder is sent when none is set and the server is not OpenAI's.
+    ``timeout_s`` is the longest silence: waiting for the first chunk, or between two (the whole reply when
+    ``stream`` is off). A request's own ``timeout_s`` bounds it overall.
     """
 
     def __init__(
@@ -223,9 +283,10 @@ class OpenAICompatibleClient:
         *,
         base_url: str | None = None,
         api_key: str | None = None,
-        timeout_s: float = 120.0,
+        timeout_s: float = 45.0,
         retry: RetryPolicy = RetryPolicy(),
         profile: ModelProfile | None = None,
+        stream: bool = True,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         import openai
@@ -242,9 +303,12 @@ class OpenAICompatibleClient:
         self.timeout_s = timeout_s
         self.retry = retry
         self.profile = profile or profile_for(model)
+        self.stream = stream
+        self._key = key
         self._sleep = sleep
         self._rng = random.Random(0)
         self._openai = openai
+        self._transport_errors = _transport_errors()
         self._client = openai.OpenAI(
             base_url=self.base_url,
             api_key=key,
@@ -252,6 +316,44 @@ class OpenAICompatibleClient:
             max_retries=0,
         )
 
+    # ------------------------------------------------------------------ what the server says about itself
+    def describe_server(self) -> dict:
+        """The server's identity for the cache key and the provenance, and its context length when it
+        reports one: ``{"base_url", "model", "reported": {...} | None, "context": int | None}``. Reads
+        ``/models`` (the model's entry, minus volatile fields) and llama.cpp's ``/props``; either may be
+        missing (a short timeout, never an error)."""
+        entry = self._get_json(self.base_url + "/models")
+        reported = None
+        if isinstance(entry, dict) and isinstance(entry.get("data"), list):
+            models = [m for m in entry["data"] if isinstance(m, dict)]
+            match = [m for m in models if m.get("id") == self.model] or (models if len(models) == 1 else [])
+            if match:
+                reported = {k: v for k, v in match[0].items() if k not in ("created", "object")}
+        props = self._get_json(re.sub(r"/v1$", "", self.base_url) + "/props")
+        if isinstance(props, dict) and reported is not None:
+            path = props.get("model_path")
+            if isinstance(path, str):
+                reported["model_path"] = path
+        return {
+            "base_url": self.base_url,
+            "model": self.model,
+            "reported": reported,
+            "context": _context_length(reported, props),
+        }
+
+    def _get_json(self, url: str):
+        import urllib.request
+
+        if self.base_url == DEFAULT_BASE_URL and url.endswith("/props"):
+            return None
+        request = urllib.request.Request(url, headers={"Authorization": f"Bearer {self._key}"})
+        try:
+            with urllib.request.urlopen(request, timeout=min(5.0, self.timeout_s)) as response:  # noqa: S310
+                return json.loads(response.read(1 << 20) or b"null")
+        except (OSError, ValueError):
+            return None
+
+    # ------------------------------------------------------------------ a request
     def _payload(self, request: ChatRequest) -> dict:
         messages = [dict(m) for m in request.messages]
         if not self.profile.system_role:
@@ -269,43 +371,126 @@ class OpenAICompatibleClient:
         return payload
 
     def complete(self, request: ChatRequest) -> ChatReply:
-        oa = self._openai
         payload = self._payload(request)
-        last: Exception | None = None
+        start = time.perf_counter()
+        deadline = start + request.timeout_s if request.timeout_s is not None else None
+        abandoned = Abandoned()
+        failure: _Failure | None = None
         for attempt in range(self.retry.max_attempts):
             t0 = time.perf_counter()
+            silence = self.timeout_s if deadline is None else min(self.timeout_s, deadline - t0)
+            if silence <= 0:
+                break
+            counter = [0]  # chunks received by this attempt
             try:
-                completion = self._client.chat.completions.create(**payload)
-            except (oa.AuthenticationError, oa.PermissionDeniedError) as exc:
-                raise LLMAuthError(
-                    f"{self.base_url} rejected the API key ({exc.status_code}): {_api_message(exc)}; "
-                    "check OPENAI_API_KEY"
-                ) from None
-            except (oa.BadRequestError, oa.NotFoundError, oa.UnprocessableEntityError) as exc:
-                raise LLMRequestError(
-                    f"{self.base_url} refused the request for model {request.model!r} ({exc.status_code}): "
-                    f"{_api_message(exc)}"
-                ) from None
-            except oa.APITimeoutError as exc:
-                last = exc
-            except oa.APIConnectionError as exc:
-                last = exc
-            except oa.APIStatusError as exc:
-                if exc.status_code not in (408, 409, 429) and exc.status_code < 500:
-                    raise LLMRequestError(f"{self.base_url} answered {exc.status_code}: {_api_message(exc)}") from None
-                last = exc
-            except (oa.APIResponseValidationError, ValueError) as exc:  # ValueError: a body that is not JSON
-                last = exc
+                reply = self._attempt(payload, request, silence, deadline, counter)
+            except _Failure as exc:
+                failure = exc
+                abandoned.add(Abandoned(1, counter[0], time.perf_counter() - t0))
             else:
-                reply = self._reply(completion, time.perf_counter() - t0, attempt + 1)
-                if reply is not None:
-                    return reply
-                last = LLMServerError("the reply has no choices")
-            if attempt + 1 < self.retry.max_attempts:
-                self._sleep(self.retry.delay(attempt, _retry_after(last), self._rng))
-        raise self._final_error(last, request)
+                reply.attempts = attempt + 1
+                reply.latency_s = time.perf_counter() - start
+                reply.abandoned_requests, reply.abandoned_tokens = abandoned.requests, abandoned.tokens
+                reply.abandoned_s = abandoned.seconds
+                return reply
+            if not failure.retry or attempt + 1 == self.retry.max_attempts:
+                break
+            pause = self.retry.delay(attempt, _retry_after(failure.error), self._rng)
+            if deadline is not None and time.perf_counter() + pause + min(self.timeout_s, 1.0) > deadline:
+                break  # no time left for another attempt
+            self._sleep(pause)
+        error = self._final_error(failure.error if failure else None, request, abandoned, deadline is not None)
+        error.abandoned = abandoned
+        raise error
 
-    def _reply(self, completion, latency: float, attempts: int) -> ChatReply | None:
+    def _attempt(self, payload: dict, request: ChatRequest, silence: float, deadline, counter: list) -> ChatReply:
+        """One try; raises :class:`_Failure` (a user error such as a bad key raises at once)."""
+        oa = self._openai
+        timeout = oa.Timeout(silence, connect=min(10.0, silence))
+        try:
+            if not self.stream:
+                completion = self._client.chat.completions.create(**payload, timeout=timeout)
+                reply = self._reply(completion)
+                if reply is None:
+                    raise _Failure(LLMServerError("the reply has no choices"), retry=True)
+                return reply
+            stream = self._client.chat.completions.create(
+                **payload, stream=True, stream_options={"include_usage": True}, timeout=timeout
+            )
+            return self._read_stream(stream, request, deadline, counter)
+        except (oa.AuthenticationError, oa.PermissionDeniedError) as exc:
+            raise LLMAuthError(
+                f"{self.base_url} rejected the API key ({exc.status_code}): {_api_message(exc)}; check OPENAI_API_KEY"
+            ) from None
+        except (oa.BadRequestError, oa.NotFoundError, oa.UnprocessableEntityError) as exc:
+            message = _api_message(exc)
+            if any(w in message.lower() for w in _CONTEXT_WORDS):
+                raise LLMContextError(
+                    f"{self.base_url} refused the request for model {request.model!r} as too long for its context "
+                    f"({exc.status_code}): {message}; pass --max-context with the server's context size, so "
+                    "requests are fitted to it before they are sent"
+                ) from None
+            raise LLMRequestError(
+                f"{self.base_url} refused the request for model {request.model!r} ({exc.status_code}): {message}"
+            ) from None
+        except _Stop as stop:  # we closed the stream: the server stops generating
+            raise _Failure(LLMTimeout(stop.why), retry=False) from None
+        except oa.APITimeoutError as exc:
+            raise _Failure(exc, retry=self.stream) from None  # unstreamed, the server may still be busy with it
+        except oa.APIConnectionError as exc:
+            raise _Failure(exc, retry=True) from None
+        except oa.APIStatusError as exc:
+            if exc.status_code not in (408, 409, 429) and exc.status_code < 500:
+                raise LLMRequestError(f"{self.base_url} answered {exc.status_code}: {_api_message(exc)}") from None
+            raise _Failure(exc, retry=True) from None
+        except (oa.APIResponseValidationError, ValueError) as exc:  # ValueError: a body that is not JSON
+            raise _Failure(exc, retry=True) from None
+        except self._transport_errors as exc:  # raised while iterating a stream (the SDK wraps only the start)
+            timeout_error = "timeout" in type(exc).__name__.lower()
+            raise _Failure(_Silence() if timeout_error else exc, retry=True) from None
+
+    def _read_stream(self, stream, request: ChatRequest, deadline, counter: list) -> ChatReply:
+        parts: list[str] = []
+        finish = model = fingerprint = usage = None
+        t0 = time.perf_counter()
+        budget = request.max_tokens
+        try:
+            for chunk in stream:
+                model = getattr(chunk, "model", None) or model
+                fingerprint = getattr(chunk, "system_fingerprint", None) or fingerprint
+                if getattr(chunk, "usage", None) is not None:
+                    usage = chunk.usage
+                for choice in getattr(chunk, "choices", None) or ():
+                    delta = getattr(choice, "delta", None)
+                    text = getattr(delta, "content", None) if delta is not None else None
+                    if text:
+                        parts.append(text)
+                        counter[0] += 1
+                    finish = getattr(choice, "finish_reason", None) or finish
+                if request.progress is not None:
+                    request.progress(counter[0], time.perf_counter() - t0)
+                if budget is not None and counter[0] >= budget + _BUDGET_SLACK:
+                    finish = "length"  # the server ignores the budget: cut it here, as it should have
+                    break
+                if deadline is not None and time.perf_counter() > deadline:
+                    raise _Stop(f"the request's time limit ran out after {counter[0]} streamed chunks")
+        finally:
+            stream.close()
+        if not parts and finish is None and usage is None:
+            raise _Failure(
+                LLMServerError(f"{self.base_url} sent an unusable reply: the stream ended without content"), retry=True
+            )
+        return ChatReply(
+            text="".join(parts),
+            model=model or self.model,
+            prompt_tokens=int(getattr(usage, "prompt_tokens", 0) or 0),
+            completion_tokens=int(getattr(usage, "completion_tokens", 0) or 0) or counter[0],
+            finish_reason=finish,
+            system_fingerprint=fingerprint,
+            tokens_estimated=usage is None,
+        )
+
+    def _reply(self, completion) -> ChatReply | None:
         choices = getattr(completion, "choices", None)
         if not choices:
             return None
@@ -317,24 +502,58 @@ class OpenAICompatibleClient:
             prompt_tokens=int(getattr(usage, "prompt_tokens", 0) or 0),
             completion_tokens=int(getattr(usage, "completion_tokens", 0) or 0),
             finish_reason=choice.finish_reason,
-            latency_s=latency,
-            attempts=attempts,
             system_fingerprint=getattr(completion, "system_fingerprint", None),
         )
 
-    def _final_error(self, last: Exception | None, request: ChatRequest) -> LLMError:
+    def _final_error(self, last: Exception | None, request: ChatRequest, abandoned: Abandoned, limited: bool):
         oa = self._openai
-        n = self.retry.max_attempts
-        if isinstance(last, oa.APITimeoutError):
-            return LLMTimeout(f"no reply from {self.base_url} within {self.timeout_s:g} s ({n} attempts)")
-        if isinstance(last, oa.APIConnectionError):
+        n = abandoned.requests
+        tries = f"{n} attempt{'s' if n != 1 else ''}"
+        if isinstance(last, LLMError):
+            if isinstance(last, LLMTimeout):
+                return LLMTimeout(f"{last} ({tries}; the stream was closed, so the server stops generating)")
+            return type(last)(f"{last} ({tries})")
+        if last is None or (limited and isinstance(last, oa.APITimeoutError | _Silence)):
+            return LLMTimeout(f"no reply from {self.base_url} within the request's time limit ({tries})")
+        if isinstance(last, oa.APITimeoutError | _Silence):
+            return LLMTimeout(f"{self.base_url} was silent for {self.timeout_s:g} s ({tries}; --timeout sets it)")
+        if isinstance(last, oa.APIConnectionError) or isinstance(last, self._transport_errors):
             cause = last.__cause__ or last
-            return LLMUnreachable(f"cannot reach {self.base_url} ({n} attempts): {cause}")
+            return LLMUnreachable(f"cannot reach {self.base_url} ({tries}): {cause}")
         if isinstance(last, oa.APIStatusError):
-            return LLMServerError(
-                f"{self.base_url} kept answering {last.status_code} ({n} attempts): {_api_message(last)}"
-            )
-        return LLMServerError(f"{self.base_url} sent an unusable reply for {request.model!r} ({n} attempts): {last}")
+            return LLMServerError(f"{self.base_url} kept answering {last.status_code} ({tries}): {_api_message(last)}")
+        return LLMServerError(f"{self.base_url} sent an unusable reply for {request.model!r} ({tries}): {last}")
+
+
+class _Silence(Exception):
+    """Internal: a stream stopped sending for longer than the timeout."""
+
+
+def _transport_errors() -> tuple[type[Exception], ...]:
+    """The HTTP library's transport errors (the SDK raises them raw while a stream is being read)."""
+    import importlib
+
+    for name in ("httpx2", "httpx"):
+        try:
+            return (importlib.import_module(name).TransportError,)
+        except (ImportError, AttributeError):
+            continue
+    return ()
+
+
+def _context_length(reported: dict | None, props) -> int | None:
+    """The context length a server reports: llama.cpp's ``/props``, else vLLM's ``max_model_len`` or the
+    ``context_length`` / ``context_window`` of other servers' model entries."""
+    if isinstance(props, dict):
+        settings = props.get("default_generation_settings")
+        n_ctx = settings.get("n_ctx") if isinstance(settings, dict) else None
+        if isinstance(n_ctx, int) and n_ctx > 0:
+            return n_ctx
+    for key in ("max_model_len", "context_length", "context_window", "max_context_length"):
+        value = (reported or {}).get(key)
+        if isinstance(value, int) and value > 0:
+            return value
+    return None
 
 
 def _api_message(exc) -> str:

@@ -105,7 +105,8 @@ def extract_python(text: str, required: Sequence[str]) -> str:
         if bare is not None:
             more, more_syntax = _parse_blocks([Block("python", bare, closed=False)])
             defining = [(b, t) for b, t in more if any(isinstance(n, ast.FunctionDef) for n in t.body)]
-            syntax += more_syntax
+            if not syntax:  # the bare code is the fenced code again: its error would be reported twice
+                syntax += more_syntax
     if not defining:
         if syntax:
             raise ReplyFormatError("the Python code does not parse: " + "; ".join(syntax))

@@ -11,7 +11,10 @@ review, with a bounded repair loop, ending in a function bundle with full proven
 4. a fresh conversation reviews it (JSON :class:`ReviewVerdict`), and the verdict is acted on.
 
 Every problem of 3 and 4 goes back to the model as a repair round, at most ``max_repairs`` times; each
-round is logged. ``review="human"`` shows the functions and the LLM's review and asks to accept, reject,
+round is logged. A repair carries the task, the latest code and its problems, not the whole history, so
+the conversation does not outgrow the model's context. Every request has a completion budget (the stage's
+default, or ``max_tokens``); a reply cut at it is reported as cut and the repair asks for a shorter one.
+The whole generation has a wall-clock budget (``max_seconds``); each request gets what is left of it. ``review="human"`` shows the functions and the LLM's review and asks to accept, reject,
 edit or send back for repair.
 
 ``protocol="official"`` reproduces the authors' two calls (docs/authors_code.md#llm-pipeline) and their reply format, with
@@ -24,6 +27,7 @@ and invalid code is not sent back.
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -34,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from lamarl.errors import ConfigError, LamarlError
 from lamarl.functions.api import ENTRY_POINTS, Mode, api_names
 from lamarl.llm import prompts
-from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, Message, prompt_hash
+from lamarl.llm.client import ChatReply, ChatRequest, LLMClient, LLMError, LLMTimeout, Message, prompt_hash
 from lamarl.llm.parse import ReplyFormatError, drop_stubs, extract_python, split_functions
 from lamarl.llm.recording import Usage
 from lamarl.llm.replies import (
@@ -51,6 +55,17 @@ from lamarl.llm.tasks import TaskDefinition
 from lamarl.runs import append_jsonl
 
 MAX_HUMAN_EDITS = 5
+#: completion budget (tokens) of each stage's requests, unless ``max_tokens`` overrides them all: room for
+#: the requested answer with its reasoning, not for a model that writes until the context is full
+STAGE_MAX_TOKENS = {
+    "analysis": 1536,
+    "generation": 3072,
+    "review": 1024,
+    "official.generation": 4096,
+    "official.review": 1024,
+}
+#: how much of an unusable previous reply a repair round carries back to the model
+REPLY_ECHO_CHARS = 3000
 
 
 class GenerationFailed(LamarlError):
@@ -155,8 +170,17 @@ class GenerationOptions(BaseModel):
     max_repairs: int = Field(2, ge=0, le=10, description="repair rounds K (official: re-asks per call)")
     mode: Mode | None = Field(None, description="robot | batched; None: the task's API mode")
     sample: int = Field(0, ge=0, description="sample index: another value asks for a fresh sample")
-    temperature: float | None = None
-    max_tokens: int | None = None
+    temperature: float | None = Field(
+        1.0, ge=0, description="sent with every request (the authors': 1); None: not sent"
+    )
+    seed: int = Field(0, ge=0, description="sampling seed sent to the server: seed + sample")
+    max_tokens: int | None = Field(None, ge=1, description="completion budget of every request; None: per stage")
+    max_seconds: float = Field(1200.0, gt=0, description="wall-clock budget of the whole generation (s)")
+
+    def budget(self, tag: str) -> int:
+        """The completion budget of a request of stage ``tag`` ("generation.1", "official.review")."""
+        stage = tag if tag.startswith("official.") else tag.split(".")[0]
+        return self.max_tokens or STAGE_MAX_TOKENS[stage]
 
     @model_validator(mode="after")
     def _human_review_needs_stages(self) -> GenerationOptions:
@@ -180,14 +204,20 @@ class GenerationResult:
     basic_skills: list[str] = field(default_factory=list)
     key_sub_goals: list[str] = field(default_factory=list)
     review: dict | None = None
-    rounds: int = 0
+    rounds: int = 0  # generation rounds answered (the first and its repairs)
+    stage: str | None = None  # the last stage asked (where a failure happened)
+    error: str | None = None  # a server, budget or replay error that stopped the run
     prompt_hash: str | None = None
     prompt_parts: dict = field(default_factory=dict)
     usage: dict = field(default_factory=dict)
     transcript: str | None = None
 
+    @property
+    def status(self) -> str:
+        return "ok" if self.ok else ("aborted" if self.error else "failed")
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {"status": self.status, **asdict(self)}
 
 
 class _Failed(Exception):
@@ -206,8 +236,10 @@ class FunctionGenerator:
         *,
         checker: Checker | None = None,
         human: HumanReviewer | None = None,
+        progress: Callable[[dict], None] | None = None,
     ) -> None:
         self.client = client
+        self.progress = progress
         self.task = task
         self.options = options
         self.mode: Mode = options.mode or task.api_mode  # type: ignore[assignment]
@@ -220,6 +252,8 @@ class FunctionGenerator:
         self._parts: dict[str, str] = {}
         self._transcript: Path | None = None
         self._prompt_hash: str | None = None
+        self._start = time.monotonic()
+        self._stage: str | None = None
 
     # ------------------------------------------------------------------ plumbing
     def _event(self, event: str, **data) -> None:
@@ -227,37 +261,85 @@ class FunctionGenerator:
             return
         append_jsonl(self._transcript, {"event": event, **data})
 
+    def _emit(self, event: str, tag: str, **data) -> None:
+        if self.progress is not None:
+            self.progress({"event": event, "stage": tag, "elapsed": time.monotonic() - self._start, **data})
+
     def _ask(self, messages: list[Message], tag: str, attempt: int = 0) -> ChatReply:
+        """One request within the time left; an LLM error leaves here naming its stage."""
         o = self.options
+        self._stage = tag
+        left = o.max_seconds - (time.monotonic() - self._start)
+        if left <= 0:
+            raise LLMTimeout(
+                f"at {stage_name(tag)}: the generation's {o.max_seconds:g} s budget (--max-seconds) is spent"
+            )
         request = ChatRequest(
             model=self.client.model,
             messages=tuple(dict(m) for m in messages),
             temperature=o.temperature,
-            max_tokens=o.max_tokens,
+            max_tokens=o.budget(tag),
+            seed=o.seed + o.sample,
             sample=o.sample,
             attempt=attempt,
             tag=tag,
+            timeout_s=left,
+            progress=lambda tokens, seconds: self._emit("tokens", tag, tokens=tokens, seconds=seconds),
         )
-        reply = self.client.complete(request)
+        self._emit("request", tag)
+        try:
+            reply = self.client.complete(request)
+        except LLMError as exc:
+            self._usage.add_abandoned(exc.abandoned)
+            exc.args = (f"at {stage_name(tag)}: {exc}",)
+            raise
         self._usage.requests += 1
         self._usage.add(reply)
-        self._event("reply", tag=tag, key=request.key(), cached=reply.cached, text=reply.text)
+        self._emit("reply", tag, tokens=reply.completion_tokens, seconds=reply.latency_s, cached=reply.cached)
+        self._event(
+            "reply",
+            tag=tag,
+            key=request.key(),
+            cached=reply.cached,
+            finish_reason=reply.finish_reason,
+            latency_s=round(reply.latency_s, 3),
+            text=reply.text,
+        )
         return reply
 
+    def _cut(self, reply: ChatReply, tag: str) -> str | None:
+        """The problem of a reply that stopped at its budget (None when it ended by itself)."""
+        if reply.finish_reason != "length":
+            return None
+        return f"the reply stopped at the {self.options.budget(tag):,}-token budget before it was complete"
+
     def _ask_parsed(self, messages: list[Message], tag: str, parse: Callable[[str], object]):
-        """Ask, parse; on a format error continue the conversation with the error, at most
-        ``max_repairs`` times. ``messages`` is extended with the exchange."""
+        """Ask, parse; on a format error ask again with the error (the request carries the prompt, the
+        unusable reply and the problem, not earlier attempts), at most ``max_repairs`` times. On success
+        ``messages`` is extended with the accepted reply."""
         problem = ""
+        tail: list[Message] = []
         for attempt in range(self.options.max_repairs + 1):
-            reply = self._ask(messages, f"{tag}.{attempt}")
-            messages.append({"role": "assistant", "content": reply.text})
+            name = f"{tag}.{attempt}"
+            reply = self._ask(messages + tail, name, attempt=attempt)  # a repeated repair is a new sample
+            cut = self._cut(reply, name)
             try:
-                return parse(reply.text)
+                if cut:
+                    raise ReplyFormatError(cut)
+                value = parse(reply.text)
             except ReplyFormatError as exc:
                 problem = str(exc)
                 self._event("format_error", tag=tag, attempt=attempt, problem=problem)
-                messages.append(prompts.format_repair_request(problem))
-                self._parts[prompts.REPAIR_FORMAT.name] = str(prompts.REPAIR_FORMAT.version)
+                if cut:
+                    repair = prompts.length_repair_request(self.options.budget(name))
+                    self._parts[prompts.REPAIR_LENGTH.name] = str(prompts.REPAIR_LENGTH.version)
+                else:
+                    repair = prompts.format_repair_request(problem)
+                    self._parts[prompts.REPAIR_FORMAT.name] = str(prompts.REPAIR_FORMAT.version)
+                tail = [{"role": "assistant", "content": _echo(reply.text)}, repair]
+                continue
+            messages.append({"role": "assistant", "content": reply.text})
+            return value
         raise _Failed(f"the {tag} reply was unusable after {self.options.max_repairs} repairs: {problem}")
 
     def _sources(self, text: str) -> tuple[str, str, str]:
@@ -268,12 +350,16 @@ class FunctionGenerator:
         return source, parts["robot_policy"], parts["compute_reward"]
 
     # ------------------------------------------------------------------ entry point
-    def run(self, out_dir: str | Path) -> GenerationResult:
+    def run(self, out_dir: str | Path, *, transcript: str | Path | None = None) -> GenerationResult:
         """Generate into ``out_dir``: the bundle (policy.py, reward.py, bundle.json) when accepted, and
-        ``llm/rounds.jsonl`` (this run's transcript) in any case."""
+        ``llm/rounds.jsonl`` (this run's transcript; ``transcript`` puts it elsewhere, e.g. a replay's own
+        folder) in any case. An LLM error is raised with the stage and the transcript in its message and
+        the partial result (usage included) as its ``result``."""
         out = Path(out_dir)
         (out / "llm").mkdir(parents=True, exist_ok=True)
-        self._transcript = out / "llm" / "rounds.jsonl"
+        self._transcript = Path(transcript) if transcript is not None else out / "llm" / "rounds.jsonl"
+        self._transcript.parent.mkdir(parents=True, exist_ok=True)
+        self._start = time.monotonic()
         o = self.options
         result = GenerationResult(ok=False, task=self.task.name, mode=self.mode, options=o.model_dump())
         result.transcript = str(self._transcript)
@@ -288,10 +374,13 @@ class FunctionGenerator:
         except _Failed as exc:
             result.failure = str(exc)
         except LamarlError as exc:  # the server, the budget or the replay cache: a clear error for the caller
-            self._event(
-                "aborted", error=f"{type(exc).__name__}: {exc}", rounds=result.rounds, usage=self._usage.as_dict()
-            )
+            result.stage, result.error = self._stage, f"{type(exc).__name__}: {exc}"
+            result.usage = self._usage.as_dict()
+            self._event("aborted", error=result.error, stage=self._stage, rounds=result.rounds, usage=result.usage)
+            exc.args = (f"{exc} (transcript: {self._transcript})",)
+            exc.result = result
             raise
+        result.stage = self._stage
         result.usage = self._usage.as_dict()
         result.prompt_parts = dict(self._parts)
         result.prompt_hash = self._prompt_hash
@@ -315,14 +404,18 @@ class FunctionGenerator:
             self._event("analysis", **analysis.model_dump())
             conversation.append(prompts.generation_request())
             self._parts[prompts.FORMAT_GENERATION.name] = str(prompts.FORMAT_GENERATION.version)
+        tail: list[Message] = []  # a repair round: the latest reply and its problems
         for round_index in range(o.max_repairs + 1):
+            tag = f"generation.{round_index}"
+            reply = self._ask(conversation + tail, tag, attempt=round_index)  # a repeated repair is a new sample
             result.rounds = round_index + 1
-            reply = self._ask(conversation, f"generation.{round_index}")
-            conversation.append({"role": "assistant", "content": reply.text})
-            policy = reward = None
+            policy = reward = source = None
             problems: list[Problem] = []
+            cut = self._cut(reply, tag)
             try:
-                _, policy, reward = self._sources(reply.text)
+                if cut:
+                    raise ReplyFormatError(cut)
+                source, policy, reward = self._sources(reply.text)
                 if plan is None:
                     plan = parse_plan(reply.text)
             except ReplyFormatError as exc:
@@ -349,8 +442,14 @@ class FunctionGenerator:
             if round_index == o.max_repairs:
                 summary = "; ".join(str(p) for p in problems[:5])
                 raise _Failed(f"no acceptable functions after {o.max_repairs} repair rounds: {summary}")
-            conversation.append(prompts.repair_request([str(p) for p in problems]))
-            self._parts[prompts.REPAIR.name] = str(prompts.REPAIR.version)
+            echo = f"```python\n{source}```" if source is not None else _echo(reply.text)
+            if cut:
+                repair = prompts.length_repair_request(o.budget(tag))
+                self._parts[prompts.REPAIR_LENGTH.name] = str(prompts.REPAIR_LENGTH.version)
+            else:
+                repair = prompts.repair_request([str(p) for p in problems])
+                self._parts[prompts.REPAIR.name] = str(prompts.REPAIR.version)
+            tail = [{"role": "assistant", "content": echo}, repair]
 
     def _review(self, plan: FunctionPlan, policy: str, reward: str, result: GenerationResult):
         """LLM review, then (``review="human"``) the human's decision.
@@ -420,10 +519,12 @@ class FunctionGenerator:
         at most ``max_repairs`` more times."""
         problem = None
         for attempt in range(self.options.max_repairs + 1):
+            reply = self._ask(messages, tag, attempt=attempt)
             if on_attempt is not None:
                 on_attempt(attempt)
-            reply = self._ask(messages, tag, attempt=attempt)
             try:
+                if self._cut(reply, tag):
+                    raise ReplyFormatError(self._cut(reply, tag))
                 return parse(reply.text)
             except ReplyFormatError as exc:
                 problem = str(exc)
@@ -454,6 +555,11 @@ class FunctionGenerator:
             "sample": o.sample,
             "rounds": result.rounds,
             "max_repairs": o.max_repairs,
+            "sampling": {"temperature": o.temperature, "seed": o.seed + o.sample},
+            "max_tokens": {stage: o.budget(stage) for stage in STAGE_MAX_TOKENS},
+            "max_seconds": o.max_seconds,
+            "server": getattr(self.client, "server", None) or None,
+            "max_context": getattr(self.client, "max_context", None),
             "usage": result.usage,
             "transcript": "llm/rounds.jsonl",
         }
@@ -467,6 +573,25 @@ class FunctionGenerator:
         return write_bundle(out, policy_source=result.policy_source, reward_source=result.reward_source, meta=meta)
 
 
+def stage_name(tag: str) -> str:
+    """A request tag as a person reads it: ``generation.1`` -> ``generation round 2``, ``analysis.0`` ->
+    ``analysis``, ``review.1`` -> ``review, retry 1``."""
+    stage, _, index = tag.rpartition(".")
+    if not stage or not index.isdigit():
+        return tag
+    n = int(index)
+    if stage == "generation":
+        return f"generation round {n + 1}"
+    return stage if n == 0 else f"{stage}, retry {n}"
+
+
+def _echo(text: str) -> str:
+    """An unusable reply as a repair round carries it back: its beginning, so the request stays small."""
+    if len(text) <= REPLY_ECHO_CHARS:
+        return text
+    return text[:REPLY_ECHO_CHARS] + f"\n[... {len(text) - REPLY_ECHO_CHARS:,} more characters not repeated]"
+
+
 def generate(
     client: LLMClient,
     task: TaskDefinition,
@@ -475,6 +600,7 @@ def generate(
     *,
     checker: Checker | None = None,
     human: HumanReviewer | None = None,
+    progress: Callable[[dict], None] | None = None,
 ) -> GenerationResult:
     """Run one generation (see :class:`FunctionGenerator`)."""
-    return FunctionGenerator(client, task, options, checker=checker, human=human).run(out_dir)
+    return FunctionGenerator(client, task, options, checker=checker, human=human, progress=progress).run(out_dir)

@@ -131,6 +131,13 @@ REPAIR_FORMAT = PromptPart(
     "Your reply could not be used: {problem}\nReply again in the requested format.",
 )
 
+REPAIR_LENGTH = PromptPart(
+    "repair.length",
+    1,
+    "Your previous reply stopped at the {budget:,}-token budget before it was complete. Reply again, much "
+    "shorter: no explanation, only what was asked for, in the requested format.",
+)
+
 
 def _contract(mode: Mode, with_api: bool) -> PromptPart:
     tools = "the basic APIs and constants above, " if with_api else ""
@@ -221,6 +228,10 @@ def repair_request(problems: list[str]) -> Message:
 
 def format_repair_request(problem: str) -> Message:
     return {"role": "user", "content": REPAIR_FORMAT.text.format(problem=problem)}
+
+
+def length_repair_request(budget: int) -> Message:
+    return {"role": "user", "content": REPAIR_LENGTH.text.format(budget=budget)}
 
 
 def _enumerate(items: list[str]) -> str:

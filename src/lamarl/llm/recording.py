@@ -6,24 +6,34 @@ generation offline and identically; a miss is an error), and enforces a budget o
 :func:`open_client` builds the usual stack for a run directory.
 
 A cache key is the SHA-256 of the canonical JSON of what determines a reply: model, messages, sampling
-options and ``sample`` (which tells repeated samples of one prompt apart). The server address and the API
-key are not part of it: a model name identifies the model, and replay needs no server.
+options, ``sample`` (which tells repeated samples of one prompt apart) and the server's identity: its
+address and what its ``/models`` reports about the model, recorded in ``<cache>/servers.json`` so that a
+replay, which has no server, uses the identity of the run it replays. A local server answers to any
+alias, so another model under the same alias is another key. The API key is not part of it.
+
+Before a request goes out, the recorder checks that it fits the model's context (``max_context``, else
+what the server reports): the completion budget is shrunk to what is left, and a prompt that leaves less
+than :data:`MIN_COMPLETION` tokens is refused with :class:`LLMContextError` instead of being sent.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
-from dataclasses import dataclass, field
+import time
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 from lamarl.llm.client import (
+    Abandoned,
     BudgetExceeded,
     ChatReply,
     ChatRequest,
     LLMClient,
+    LLMContextError,
     LLMError,
     LLMRequestError,
     OpenAICompatibleClient,
@@ -31,8 +41,12 @@ from lamarl.llm.client import (
     RetryPolicy,
     canonical_json,
     prompt_hash,
+    sha256_text,
 )
 from lamarl.runs import append_jsonl
+
+#: the smallest completion budget a request is sent with when the context is nearly full
+MIN_COMPLETION = 256
 
 
 @dataclass
@@ -43,6 +57,9 @@ class Usage:
     cached_requests: int = 0
     prompt_tokens: int = 0
     completion_tokens: int = 0
+    abandoned_requests: int = 0  # attempts that gave no reply (timeouts, dropped streams, 5xx)
+    abandoned_tokens: int = 0  # what the server streamed for them before they were given up
+    abandoned_seconds: float = 0.0
 
     def add(self, reply: ChatReply, *, count_cached_tokens: bool = True) -> None:
         """Count one reply; a cached reply's tokens count only with ``count_cached_tokens`` (a budget
@@ -51,6 +68,14 @@ class Usage:
         if count_cached_tokens or not reply.cached:
             self.prompt_tokens += reply.prompt_tokens
             self.completion_tokens += reply.completion_tokens
+        if not reply.cached:
+            self.add_abandoned(Abandoned(reply.abandoned_requests, reply.abandoned_tokens, reply.abandoned_s))
+
+    def add_abandoned(self, abandoned: Abandoned | None) -> None:
+        if abandoned is not None:
+            self.abandoned_requests += abandoned.requests
+            self.abandoned_tokens += abandoned.tokens
+            self.abandoned_seconds += abandoned.seconds
 
     def as_dict(self) -> dict:
         return {
@@ -58,6 +83,9 @@ class Usage:
             "cached_requests": self.cached_requests,
             "prompt_tokens": self.prompt_tokens,
             "completion_tokens": self.completion_tokens,
+            "abandoned_requests": self.abandoned_requests,
+            "abandoned_tokens": self.abandoned_tokens,
+            "abandoned_seconds": round(self.abandoned_seconds, 3),
         }
 
 
@@ -74,7 +102,7 @@ class Budget:
         with self._lock:
             if self.max_requests is not None and self.spent.requests >= self.max_requests:
                 raise BudgetExceeded(f"request budget spent ({self.max_requests} requests)")
-            tokens = self.spent.prompt_tokens + self.spent.completion_tokens
+            tokens = self.spent.prompt_tokens + self.spent.completion_tokens + self.spent.abandoned_tokens
             if self.max_tokens is not None and tokens >= self.max_tokens:
                 raise BudgetExceeded(f"token budget spent ({tokens} of {self.max_tokens} tokens)")
             self.spent.requests += 1
@@ -82,6 +110,10 @@ class Budget:
     def charge(self, reply: ChatReply) -> None:
         with self._lock:
             self.spent.add(reply, count_cached_tokens=False)
+
+    def charge_abandoned(self, abandoned: Abandoned | None) -> None:
+        with self._lock:
+            self.spent.add_abandoned(abandoned)
 
     def usage(self) -> dict:
         with self._lock:
@@ -143,6 +175,7 @@ class RecordingClient:
         mode: CacheMode = "cache",
         budget: Budget | None = None,
         model: str | None = None,
+        max_context: int | None = None,
     ) -> None:
         if mode == "replay" and cache_dir is None:
             raise LLMRequestError("replay needs a cache directory")
@@ -156,6 +189,25 @@ class RecordingClient:
         self.log_path = Path(log_path)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.base_url = getattr(inner, "base_url", None)
+        self.server = self._identify()
+        self.base_url = self.base_url or self.server.get("base_url")
+        self.max_context = max_context or self.server.get("context")
+        self._server_key = _server_key(self.server)
+
+    def _identify(self) -> dict:
+        """The server's identity: asked of the server when live (and recorded beside the cache), read from
+        the record when replaying. ``{}`` when unknown (a scripted client, or a recording made before)."""
+        servers = self.cache.directory / "servers.json" if self.cache is not None else None
+        recorded = json.loads(servers.read_text(encoding="utf-8")) if servers and servers.is_file() else {}
+        if self.mode == "replay" or not hasattr(self.inner, "describe_server"):
+            return recorded.get(self.model, {}) if self.mode == "replay" else {}
+        identity = self.inner.describe_server()
+        if servers is not None and recorded.get(self.model) != identity:
+            servers.parent.mkdir(parents=True, exist_ok=True)
+            tmp = servers.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps({**recorded, self.model: identity}, indent=2) + "\n", encoding="utf-8")
+            os.replace(tmp, servers)
+        return identity
 
     def _log(self, event: str, request: ChatRequest, key: str, **extra) -> None:
         record = {
@@ -173,7 +225,26 @@ class RecordingClient:
         }
         append_jsonl(self.log_path, record)
 
+    def fit(self, request: ChatRequest) -> ChatRequest:
+        """The request with its completion budget shrunk to the context left, or :class:`LLMContextError`
+        when the prompt leaves less than :data:`MIN_COMPLETION` tokens (nothing is sent)."""
+        if not self.max_context:
+            return request
+        prompt = estimate_tokens(request.messages)
+        room = self.max_context - prompt
+        wanted = request.max_tokens if request.max_tokens is not None else room
+        if room < min(MIN_COMPLETION, wanted):
+            raise LLMContextError(
+                f"the {request.tag or 'LLM'} request was not sent: its prompt is about {prompt:,} tokens, which "
+                f"leaves {max(room, 0):,} of the model's {self.max_context:,}-token context for the reply "
+                f"(at least {MIN_COMPLETION} needed; --max-context sets the context)"
+            )
+        if request.max_tokens is None or request.max_tokens > room:
+            return replace(request, max_tokens=room)
+        return request
+
     def complete(self, request: ChatRequest) -> ChatReply:
+        request = replace(self.fit(request), server=self._server_key)
         key = request.key()
         if self.cache is not None and self.mode != "refresh":
             hit = self.cache.get(key)
@@ -188,11 +259,21 @@ class RecordingClient:
                     f"no recorded reply for the {request.tag or 'LLM'} request {key[:12]} "
                     f"(model {request.model!r}) in {self.cache.directory}"
                 )
+        t0 = time.perf_counter()
         try:
             self.budget.acquire()
             reply = self.inner.complete(request)
         except LLMError as exc:
-            self._log("error", request, key, error=f"{type(exc).__name__}: {exc}")
+            self.budget.charge_abandoned(exc.abandoned)
+            abandoned = asdict(exc.abandoned) if exc.abandoned is not None else None
+            self._log(
+                "error",
+                request,
+                key,
+                error=f"{type(exc).__name__}: {exc}",
+                abandoned=abandoned,
+                latency_s=round(time.perf_counter() - t0, 4),
+            )
             raise
         self.budget.charge(reply)
         if self.cache is not None:
@@ -205,11 +286,30 @@ class RecordingClient:
             usage=_usage(reply),
             latency_s=round(reply.latency_s, 4),
             attempts=reply.attempts,
+            abandoned={
+                "requests": reply.abandoned_requests,
+                "tokens": reply.abandoned_tokens,
+                "seconds": reply.abandoned_s,
+            },
             finish_reason=reply.finish_reason,
             reply_model=reply.model,
             system_fingerprint=reply.system_fingerprint,
         )
         return reply
+
+
+def estimate_tokens(messages) -> int:
+    """A deliberately high estimate of a prompt's tokens (3 characters per token, code-heavy text, plus
+    the chat template's few tokens per message): no tokenizer is needed, and an over-estimate only
+    shrinks the completion budget."""
+    return sum(math.ceil(len(m["content"]) / 3) + 8 for m in messages)
+
+
+def _server_key(server: dict) -> str:
+    """What of the identity is part of the cache key: the address and what the server reports."""
+    if not server:
+        return ""
+    return sha256_text(canonical_json({"base_url": server.get("base_url"), "reported": server.get("reported")}))
 
 
 def _usage(reply: ChatReply) -> dict:
@@ -222,16 +322,19 @@ def open_client(
     *,
     base_url: str | None = None,
     api_key: str | None = None,
-    timeout_s: float = 120.0,
+    timeout_s: float = 45.0,
     replay: bool = False,
     cache_dir: str | Path | None = None,
     max_requests: int | None = None,
     max_tokens: int | None = None,
-    retry: RetryPolicy = RetryPolicy(),
+    max_context: int | None = None,
+    retries: int = 1,
+    stream: bool = True,
 ) -> RecordingClient:
     """The client the commands use: an OpenAI-compatible server (none when replaying) behind the
-    recorder, logging to ``<run_dir>/llm/requests.jsonl`` and caching under ``cache_dir`` (default
-    ``<run_dir>/llm/cache``)."""
+    recorder, logging to ``<run_dir>/llm/requests.jsonl`` (a replay to ``<run_dir>/llm/replays/<time>/``,
+    so the recorded run's log stays as it was) and caching under ``cache_dir`` (default
+    ``<run_dir>/llm/cache``). ``retries``: further attempts after a failed one (see the client)."""
     if not model:
         raise LLMRequestError("no model given (--model or $LAMARL_LLM_MODEL)")
     run_dir = Path(run_dir)
@@ -241,13 +344,26 @@ def open_client(
     inner = (
         None
         if replay
-        else OpenAICompatibleClient(model, base_url=base_url, api_key=api_key, timeout_s=timeout_s, retry=retry)
+        else OpenAICompatibleClient(
+            model,
+            base_url=base_url,
+            api_key=api_key,
+            timeout_s=timeout_s,
+            retry=RetryPolicy(max_attempts=1 + retries),
+            stream=stream,
+        )
     )
+    log_dir = run_dir / "llm"
+    if replay:
+        log_dir = log_dir / "replays" / time.strftime("%Y%m%d-%H%M%S")
+        while log_dir.exists():
+            log_dir = log_dir.with_name(log_dir.name + "+")
     return RecordingClient(
         inner,
-        log_path=run_dir / "llm" / "requests.jsonl",
+        log_path=log_dir / "requests.jsonl",
         cache_dir=cache,
         mode="replay" if replay else "cache",
         budget=Budget(max_requests=max_requests, max_tokens=max_tokens),
         model=model,
+        max_context=max_context,
     )
