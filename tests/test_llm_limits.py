@@ -34,7 +34,7 @@ from lamarl.llm.client import (
 )
 from lamarl.llm.parse import ReplyFormatError, extract_python
 from lamarl.llm.pipeline import STAGE_MAX_TOKENS, GenerationOptions, SandboxChecker, generate
-from lamarl.llm.recording import MIN_COMPLETION, Budget, RecordingClient, open_client
+from lamarl.llm.recording import MIN_COMPLETION, RecordingClient, open_client
 from lamarl.llm.tasks import ASSEMBLY
 
 FAST = RetryPolicy(max_attempts=2, base_delay_s=0.01, max_delay_s=0.02)

@@ -25,7 +25,8 @@ from lamarl.errors import ConfigError
 from lamarl.runs import default_run_dir
 
 experiment_app = typer.Typer(
-    help="The paper's experiments (table1 and compare: Table I; prompt-ablation: Table II; curves: Fig. 6).",
+    help="The paper's experiments (table1 and compare: Table I; prompt-ablation: Table II; prior-ablation: "
+    "Fig. 6 and its sample efficiency; curves: any runs' learning curves).",
     no_args_is_help=True,
 )
 
@@ -218,10 +219,7 @@ def table1(
     train, task_fields = _parse_set(settings)
     if task_fields:
         raise ConfigError("table1 --set takes TrainConfig fields only (no task.KEY)")
-    try:
-        seed_list = tuple(int(x) for x in seeds.split(",") if x.strip())
-    except ValueError:
-        raise ConfigError(f"--seeds must be a comma list of integers, got {seeds!r}") from None
+    seed_list = _seed_list(seeds)
     cfg = Table1Config(
         methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
         seeds=seed_list,
@@ -245,6 +243,69 @@ def table1(
         )
     else:
         typer.echo((out / "table.md").read_text())
+
+
+@experiment_app.command("prior-ablation")
+def prior_ablation(
+    out: Path = typer.Option(..., "-o", "--out", help="experiment directory (rerun the command to resume it)"),
+    shapes: str = typer.Option("A..Z", "--shapes", help="comma list; A..Z expands"),
+    seeds: str = typer.Option("0,1,2", "--seeds", help="comma list of seeds"),
+    episodes: int = typer.Option(3000, "--episodes", min=1, help="training episodes per arm and seed"),
+    eval_every: int = typer.Option(100, "--eval-every", min=1, help="evaluate M2 on every shape every K episodes"),
+    eval_steps: int = typer.Option(200, "--eval-steps", min=1, help="steps of each evaluation"),
+    envs: int = typer.Option(8, "--envs", min=1, help="parallel environments in training"),
+    tolerance: float = typer.Option(0.15, "--tolerance", min=0.001, help="convergence band around the final M2"),
+    window: int = typer.Option(3, "--window", min=1, help="moving-average window (evaluations)"),
+    hold: int = typer.Option(3, "--hold", min=1, help="evaluations the average must stay in the band"),
+    settings: list[str] = typer.Option([], "--set", help="TrainConfig field for every run, KEY=VALUE (JSON value)"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Ablation 1 (Fig. 6): with and without the prior, M2 per shape over training, sample efficiency SE."""
+    from lamarl.cli.train import _parse_set
+    from lamarl.experiments.prior_ablation import PriorAblationConfig, run_prior_ablation
+    from lamarl.shapes import parse_shape_list
+
+    set_threads("cpu", threads)
+    train, task_fields = _parse_set(settings)
+    if task_fields:
+        raise ConfigError("prior-ablation --set takes TrainConfig fields only (no task.KEY)")
+    cfg = PriorAblationConfig(
+        shapes=tuple(parse_shape_list(shapes)),
+        seeds=_seed_list(seeds),
+        episodes=episodes,
+        eval_every=eval_every,
+        eval_steps=eval_steps,
+        envs=envs,
+        window=window,
+        tolerance=tolerance,
+        hold=hold,
+        train=train,
+    )
+    doc = run_prior_ablation(cfg, out, log=lambda message: stderr.print(f"[prior-ablation] {message}"))
+    if json_out:
+        emit_json(
+            {
+                "out": str(out),
+                "table_md": str(out / "table.md"),
+                "table_json": str(out / "table.json"),
+                "fig6": str(out / "fig6.png"),
+                "se_average": doc["se_average"],
+                "se": {name: s["se_mean"] for name, s in doc["shapes"].items()},
+            }
+        )
+    else:
+        typer.echo((out / "table.md").read_text())
+
+
+def _seed_list(seeds: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in seeds.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"--seeds must be a comma list of integers, got {seeds!r}") from None
+    if not values:
+        raise ConfigError("--seeds is empty")
+    return values
 
 
 @experiment_app.command("curves")
