@@ -14,6 +14,8 @@ for protocol in per-shape sequential; do
 done
 python docs/study/figures.py docs/table_i/per-shape/table.json docs/table_i/per-shape.png
 python docs/study/figures.py docs/table_i/sequential/table.json docs/table_i/sequential.png
+lamarl experiment compare --methods meanshift,shipped,shipped-mdr,shipped-airl --shapes R --steps 300 --seed 0 \
+  --threads 2 -o /tmp/lamarl-fig5 --fig5 docs/table_i/fig5.png --figure-shapes L,A,M,A,R,L --json > /dev/null
 lamarl eval shipped --protocol sequential --shapes R,L,plus,B,O,T --png docs/lamarl_trajectories.png > /dev/null
 lamarl eval --controller meanshift --protocol sequential --shapes R,L,plus,B,O,T --png docs/demo_trajectories.png > /dev/null
 echo "wrote docs/table_i/{per-shape,sequential,unseen-per-shape,unseen-sequential}/table.md and the figures"

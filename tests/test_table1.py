@@ -74,6 +74,7 @@ def test_table1_trains_evaluates_resumes_and_aggregates(tmp_path):
     assert len(cell["per_seed"]) == 2 and cell["ci95"] is not None and 0 < cell["mean"] < 1
     md = (out / "table.md").read_text()
     assert "### coverage M1" in md and "**" in md and "The paper's Table I" in md
+    assert (out / "fig5.png").stat().st_size > 10_000  # Fig. 5: the three methods on R then L
     # a rerun trains nothing and gives the same table
     stamp = (out / "runs" / "mdr__seed0" / "policy.pt").stat().st_mtime_ns
     (out / "eval" / "seed1.json").unlink()  # as if the run had stopped before evaluating seed 1

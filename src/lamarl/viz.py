@@ -99,6 +99,68 @@ def plot_trajectories(
     return _save(fig, path)
 
 
+def plot_assembly_grid(
+    rows: Sequence[tuple[str, np.ndarray, np.ndarray]],
+    segments: Sequence[tuple[int, int, np.ndarray, float, str]],
+    stats: Sequence[Sequence[str]],
+    path: str | Path,
+    r_avoid: float,
+    arena_half: float = 2.4,
+    title: str = "",
+) -> Path:
+    """The paper's Fig. 5: one row per method, one column per shape of the sequential assembly.
+
+    Each panel: the trajectories of that shape's steps coloured by speed (one colour scale for the whole
+    figure), the final robot disks (red where the robot collides at the end), a red cross at the midpoint
+    of every colliding pair of every step, and the panel's metrics as text (``stats[row][col]``).
+    ``rows``: ``(name, positions [T + 1, N, 2], velocities [T + 1, N, 2])``; ``segments`` as in
+    :func:`plot_trajectories`."""
+    n_rows, n_cols = len(rows), len(segments)
+    fig, axes = plt.subplots(
+        n_rows, n_cols, figsize=(2.2 * n_cols + 1.0, 2.2 * n_rows + 0.5), dpi=110, squeeze=False, layout="constrained"
+    )
+    vmax = max(max(float(np.linalg.norm(v, axis=-1).max()) for _, _, v in rows), 1e-6)
+    norm = plt.Normalize(0, vmax)
+    for r, (name, positions, velocities) in enumerate(rows):
+        speed = np.linalg.norm(velocities, axis=-1)
+        for c, (start, end, cells, l_cell, shape) in enumerate(segments):
+            ax = axes[r, c]
+            _draw_cells(ax, cells, l_cell)
+            seg, sp = positions[start : end + 1], speed[start : end + 1]
+            lines = np.stack([seg[:-1], seg[1:]], axis=2).reshape(-1, 2, 2)  # [(t, robot), 2, 2]
+            lc = LineCollection(lines, cmap="viridis", norm=norm, linewidths=0.6)
+            lc.set_array(sp[1:].reshape(-1))
+            ax.add_collection(lc)
+            gap = np.linalg.norm(seg[:, :, None, :] - seg[:, None, :, :], axis=-1)
+            t, i, j = np.nonzero(np.triu(gap < 2 * r_avoid, k=1))
+            if len(t):
+                mid = (seg[t, i] + seg[t, j]) / 2
+                ax.scatter(mid[:, 0], mid[:, 1], marker="x", s=5, c="red", linewidths=0.5, alpha=0.35, zorder=3)
+            final = seg[-1]
+            hit = np.triu(gap[-1] < 2 * r_avoid, k=1)
+            colliding = hit.any(0) | hit.any(1)
+            _draw_disks(ax, final[~colliding], r_avoid, facecolors="none", edgecolors="black", linewidths=0.6)
+            _draw_disks(ax, final[colliding], r_avoid, facecolors="none", edgecolors="red", linewidths=0.9)
+            # the first shape shows the entry from the whole arena; the later ones zoom on the shape
+            reach = arena_half if c == 0 else float(np.abs(cells).max()) + 0.45
+            ax.set_xlim(-reach, reach)
+            ax.set_ylim(-reach, reach)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.text(0.02, 0.02, stats[r][c], transform=ax.transAxes, fontsize=6, va="bottom")
+            if r == 0:
+                ax.set_title(shape, fontsize=9)
+            if c == 0:
+                ax.set_ylabel(name, fontsize=9)
+    fig.colorbar(
+        plt.cm.ScalarMappable(cmap="viridis", norm=norm), ax=axes.ravel().tolist(), shrink=0.6, label="speed (m/s)"
+    )
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
 def animate(
     positions: np.ndarray,
     cells_per_frame: Sequence[np.ndarray],

@@ -140,6 +140,12 @@ def compare_methods(
     threads: int = typer.Option(
         1, "--threads", min=1, help="torch CPU threads (float reductions, hence digits, depend on it)"
     ),
+    fig5: Path | None = typer.Option(
+        None, "--fig5", help="also draw the paper's Fig. 5 (the methods on a sequential assembly) to this PNG"
+    ),
+    figure_shapes: str = typer.Option(
+        "L,A,M,A,R,L", "--figure-shapes", help="Fig. 5: the shapes of the drawn sequential assembly"
+    ),
     json_out: bool = JsonOpt,
 ) -> None:
     """Table I side by side: each method on each shape (fixed pose), next to the paper's numbers."""
@@ -180,12 +186,17 @@ def compare_methods(
             progress=lambda m, s: bar.update(job, advance=1, what=f"{m} {s}"),
         )
     md, js = write_report(table, directory, command)
+    if fig5 is not None:
+        from lamarl.experiments.table1 import draw_fig5
+
+        draw_fig5({m: m for m in method_list}, parse_shape_list(figure_shapes), steps, seed, fig5)
     if json_out:
         emit_json(
             {
                 "command": command,
                 "table_md": str(md),
                 "table_json": str(js),
+                "fig5": str(fig5) if fig5 is not None else None,
                 "avg": {m: rs[-1].to_dict() for m, rs in table.items()},
             }
         )
@@ -207,10 +218,13 @@ def table1(
     steps: int = typer.Option(300, "--steps", min=1, help="evaluation steps per shape"),
     expert_pairs: int = typer.Option(1_500_000, "--expert-pairs", min=1, help="AIRL demonstrations per seed"),
     settings: list[str] = typer.Option([], "--set", help="TrainConfig field for every run, KEY=VALUE (JSON value)"),
+    figure_shapes: str | None = typer.Option(
+        None, "--figure-shapes", help="Fig. 5: the shapes of the drawn sequential assembly (default: the first 6)"
+    ),
     threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
     json_out: bool = JsonOpt,
 ) -> None:
-    """Table I: every method on every shape from the same starts, over seeds, trained where needed."""
+    """Table I: every method on every shape from the same starts, over seeds, trained where needed; Fig. 5."""
     from lamarl.cli.train import _parse_set
     from lamarl.experiments.table1 import Table1Config, run_table1
     from lamarl.shapes import parse_shape_list
@@ -230,6 +244,7 @@ def table1(
         envs=envs,
         expert_pairs=expert_pairs,
         train=train,
+        figure_shapes=tuple(parse_shape_list(figure_shapes)) if figure_shapes else None,
     )
     doc = run_table1(cfg, out, log=lambda message: stderr.print(f"[table1] {message}"))
     if json_out:
@@ -238,6 +253,7 @@ def table1(
                 "out": str(out),
                 "table_md": str(out / "table.md"),
                 "table_json": str(out / "table.json"),
+                "fig5": str(out / "fig5.png"),
                 "avg": doc["rows"].get("Avg", {}),
             }
         )

@@ -1,8 +1,9 @@
 """Table I in one command: train what each method needs, per seed, evaluate all from the same starts, aggregate.
 
 Layout of ``out``: ``config.json``; ``runs/<method>__seed<s>/`` (one training run each, resumable);
-``experts/seed<s>/`` (AIRL's demonstrations); ``eval/seed<s>.json`` (the per-seed table); ``table.md`` and
-``table.json``. Every step skips what is already on disk, so rerunning the command resumes it; the
+``experts/seed<s>/`` (AIRL's demonstrations); ``eval/seed<s>.json`` (the per-seed table); ``table.md``,
+``table.json`` and ``fig5.png`` (the paper's Fig. 5: the methods of the first seed on the sequential assembly
+of ``figure_shapes``). Every step skips what is already on disk, so rerunning the command resumes it; the
 aggregate is computed from the files only.
 
 Per shape and method, a cell is the mean over seeds of the per-seed mean (std) over the steps, as the paper
@@ -45,6 +46,9 @@ class Table1Config(BaseModel):
     envs: int = Field(8, ge=1)
     expert_pairs: int = Field(1_500_000, ge=1, description="AIRL's demonstrations per seed (the paper: 1.5e6)")
     train: dict = Field(default_factory=dict, description="further TrainConfig fields for every training run")
+    figure_shapes: tuple[str, ...] | None = Field(
+        None, description="Fig. 5: the sequential assembly of these shapes (default: the first 6 of ``shapes``)"
+    )
 
     def check(self) -> None:
         unknown = [
@@ -122,7 +126,39 @@ def run_table1(cfg: Table1Config, out: Path, log: Callable[[str], None] = lambda
     doc = aggregate(cfg, [json.loads((out / "eval" / f"seed{s}.json").read_text()) for s in cfg.seeds])
     (out / "table.json").write_text(json.dumps(doc, indent=2))
     (out / "table.md").write_text(to_markdown(doc))
+    if not (out / "fig5.png").is_file():
+        seed = cfg.seeds[0]
+        refs = {m: str(out / "runs" / f"{m}__seed{seed}") if m in TRAINABLE else m for m in cfg.methods}
+        log("drawing Fig. 5")
+        draw_fig5(refs, list(cfg.figure_shapes or cfg.shapes[:6]), cfg.steps, seed, out / "fig5.png")
     return doc
+
+
+def draw_fig5(refs: dict[str, str], shapes: list[str], steps: int, seed: int, path: Path) -> Path:
+    """Every method on the sequential assembly of ``shapes`` (one swarm, ``steps`` per shape, the
+    evaluation's start for ``seed``), drawn by :func:`lamarl.viz.plot_assembly_grid`."""
+    from lamarl.evaluate import evaluate_sequence
+    from lamarl.methods import resolve
+    from lamarl.tasks.assembly import AssemblyConfig
+    from lamarl.viz import plot_assembly_grid
+
+    rows, stats, segments, r_avoid = [], [], None, 0.1
+    for name, ref in refs.items():
+        make, config = resolve(ref)
+        config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
+        results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
+        rows.append((name, run.positions[:, 0].cpu().numpy(), run.velocities[:, 0].cpu().numpy()))
+        stats.append(
+            [f"M1 {r.m1_mean:.2f}  M2 {r.m2_mean:.0f}\n{r.collisions_per_step:.2f} pairs/step" for r in results]
+        )
+        if segments is None:
+            segments = [
+                (k * steps, (k + 1) * steps, region.cells, region.l_cell, region.name)
+                for k, region in enumerate(task.regions)
+            ]
+            r_avoid = task.config.r_avoid
+    title = f"Sequential assembly, seed {seed}, {steps} steps per shape (red: colliding pairs)"
+    return plot_assembly_grid(rows, segments, stats, path, r_avoid, title=title)
 
 
 def t_half_width(values: list[float]) -> float | None:
