@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import TINY as TINY_FIELDS
 from typer.testing import CliRunner
 
 from lamarl.cli import app
@@ -84,3 +85,43 @@ def test_table1_trains_evaluates_resumes_and_aggregates(tmp_path):
     assert json.loads((out / "table.json").read_text())["rows"] == doc["rows"]
     other = runner.invoke(app, [*args[:-1], "--steps", "30"])
     assert other.exit_code != 0 and "other settings" in str(other.exception)
+
+
+def _tiny_table1(out, **how):
+    from lamarl.experiments.table1 import Table1Config, run_table1
+
+    train = {k: v for k, v in TINY_FIELDS.items() if k not in ("episodes", "envs")}
+    cfg = Table1Config(
+        methods=("lamarl", "mdr"), seeds=(0, 1), shapes=("R",), protocol="per-shape", steps=15, episodes=2, envs=1,
+        train=train,
+    )  # fmt: skip
+    return run_table1(cfg, out, **how)
+
+
+def test_a_process_pool_gives_the_inline_table(tmp_path):
+    inline = _tiny_table1(tmp_path / "inline")
+    pooled = _tiny_table1(tmp_path / "pool", workers=2)
+    assert pooled["rows"] == inline["rows"]
+    assert {p.name for p in (tmp_path / "pool" / "runs").iterdir()} == {
+        "lamarl__seed0", "lamarl__seed1", "mdr__seed0", "mdr__seed1"
+    }  # fmt: skip
+
+
+def test_a_failed_run_is_reported_and_the_others_are_kept(tmp_path):
+    from lamarl.experiments.jobs import ExperimentError, Job, run_jobs
+
+    jobs = [
+        Job("fine", "lamarl.experiments.table1:t_half_width", {"values": [1.0, 2.0]}),
+        Job("broken", "lamarl.experiments.table1:t_half_width", {"values": "not numbers"}),
+    ]
+    with pytest.raises(ExperimentError, match="1 of 2 runs failed.*broken"):
+        run_jobs(jobs, workers=2)
+    assert run_jobs(jobs[:1], workers=2)[0] == pytest.approx(6.353, abs=1e-3)
+
+
+@pytest.mark.slow
+def test_ray_gives_the_inline_table(tmp_path):
+    pytest.importorskip("ray")  # the optional extra lamarl[ray]; skipped where it is not installed
+    inline = _tiny_table1(tmp_path / "inline")
+    on_ray = _tiny_table1(tmp_path / "ray", ray_address="local")
+    assert on_ray["rows"] == inline["rows"]

@@ -24,6 +24,11 @@ from lamarl.cli.generate import (
 from lamarl.errors import ConfigError
 from lamarl.runs import default_run_dir
 
+WorkersOpt = typer.Option(1, "--workers", min=1, help="independent runs at once, on a local process pool")
+RayOpt = typer.Option(
+    None, "--ray-address", help="run on Ray: auto | HOST:PORT | local (starts one); needs lamarl[ray]"
+)
+
 experiment_app = typer.Typer(
     help="The paper's experiments (table1 and compare: Table I; prompt-ablation: Table II; prior-ablation: "
     "Fig. 6 and its sample efficiency; curves: any runs' learning curves).",
@@ -221,7 +226,9 @@ def table1(
     figure_shapes: str | None = typer.Option(
         None, "--figure-shapes", help="Fig. 5: the shapes of the drawn sequential assembly (default: the first 6)"
     ),
-    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads per run"),
+    workers: int = WorkersOpt,
+    ray_address: str | None = RayOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """Table I: every method on every shape from the same starts, over seeds, trained where needed; Fig. 5."""
@@ -246,7 +253,14 @@ def table1(
         train=train,
         figure_shapes=tuple(parse_shape_list(figure_shapes)) if figure_shapes else None,
     )
-    doc = run_table1(cfg, out, log=lambda message: stderr.print(f"[table1] {message}"))
+    doc = run_table1(
+        cfg,
+        out,
+        log=lambda message: stderr.print(f"[table1] {message}", highlight=False),
+        workers=workers,
+        ray_address=ray_address,
+        threads=threads,
+    )
     if json_out:
         emit_json(
             {
@@ -274,7 +288,9 @@ def prior_ablation(
     window: int = typer.Option(3, "--window", min=1, help="moving-average window (evaluations)"),
     hold: int = typer.Option(3, "--hold", min=1, help="evaluations the average must stay in the band"),
     settings: list[str] = typer.Option([], "--set", help="TrainConfig field for every run, KEY=VALUE (JSON value)"),
-    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads per run"),
+    workers: int = WorkersOpt,
+    ray_address: str | None = RayOpt,
     json_out: bool = JsonOpt,
 ) -> None:
     """Ablation 1 (Fig. 6): with and without the prior, M2 per shape over training, sample efficiency SE."""
@@ -298,7 +314,14 @@ def prior_ablation(
         hold=hold,
         train=train,
     )
-    doc = run_prior_ablation(cfg, out, log=lambda message: stderr.print(f"[prior-ablation] {message}"))
+    doc = run_prior_ablation(
+        cfg,
+        out,
+        log=lambda message: stderr.print(f"[prior-ablation] {message}", highlight=False),
+        workers=workers,
+        ray_address=ray_address,
+        threads=threads,
+    )
     if json_out:
         emit_json(
             {

@@ -75,18 +75,8 @@ def converged_at(
     return None
 
 
-def _train(cfg: PriorAblationConfig, out: Path, arm: str, seed: int, log: Callable[[str], None]) -> Path:
-    from lamarl.learn.config import TrainConfig
-    from lamarl.learn.train import Trainer
-
-    run = out / "runs" / f"{arm}__seed{seed}"
-    if (run / "policy.pt").is_file():
-        return run
-    if (run / "config.json").is_file():
-        log(f"resuming {run}")
-        Trainer.resume(run).run()
-        return run
-    fields = {
+def _fields(cfg: PriorAblationConfig, arm: str, seed: int) -> dict:
+    return {
         **cfg.train,
         "method": arm,
         "episodes": cfg.episodes,
@@ -96,20 +86,37 @@ def _train(cfg: PriorAblationConfig, out: Path, arm: str, seed: int, log: Callab
         "eval_steps": cfg.eval_steps,
         "eval_shapes": list(cfg.shapes),
     }
-    log(f"training {arm}, seed {seed} -> {run}")
-    Trainer(TrainConfig(**fields), run).run()
-    return run
 
 
-def run_prior_ablation(cfg: PriorAblationConfig, out: Path, log: Callable[[str], None] = lambda _: None) -> dict:
-    """Train both arms per seed (skipping what is done), then compute SE and write the table and Fig. 6."""
+def run_prior_ablation(
+    cfg: PriorAblationConfig,
+    out: Path,
+    log: Callable[[str], None] = lambda _: None,
+    *,
+    workers: int = 1,
+    ray_address: str | None = None,
+    threads: int = 1,
+) -> dict:
+    """Train both arms per seed as independent jobs (:mod:`lamarl.experiments.jobs`; finished runs are
+    kept), then compute SE and write the table and Fig. 6."""
+    from lamarl.experiments.jobs import Job, run_jobs
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     saved = out / "config.json"
     if saved.is_file() and json.loads(saved.read_text()) != json.loads(cfg.model_dump_json()):
         raise ConfigError(f"{out} holds a prior ablation with other settings; use another -o")
     saved.write_text(cfg.model_dump_json(indent=2))
-    runs = {(arm, seed): _train(cfg, out, arm, seed, log) for seed in cfg.seeds for arm in ARMS}
+    runs = {(arm, seed): out / "runs" / f"{arm}__seed{seed}" for seed in cfg.seeds for arm in ARMS}
+    jobs = [
+        Job(
+            f"train {arm}, seed {seed}",
+            "lamarl.experiments.jobs:train_run",
+            {"run_dir": str(run), "fields": _fields(cfg, arm, seed), "label": f"{arm} seed {seed}"},
+        )
+        for (arm, seed), run in runs.items()
+    ]
+    run_jobs(jobs, workers=workers, ray_address=ray_address, threads=threads, log=log)
     doc = analyse(cfg, runs)
     (out / "table.json").write_text(json.dumps(doc, indent=2))
     (out / "table.md").write_text(to_markdown(doc))

@@ -63,30 +63,21 @@ class Table1Config(BaseModel):
             )
 
 
-def _train(cfg: Table1Config, out: Path, method: str, seed: int, log: Callable[[str], None]) -> Path:
-    """The run directory of ``method`` for ``seed``, trained (or finished) if needed."""
-    from lamarl.learn.config import TrainConfig
-    from lamarl.learn.train import Trainer
-
-    run = out / "runs" / f"{method}__seed{seed}"
-    if (run / "policy.pt").is_file():
-        return run
-    if (run / "config.json").is_file():
-        log(f"resuming {run}")
-        Trainer.resume(run).run()
-        return run
+def _train_fields(cfg: Table1Config, out: Path, method: str, seed: int) -> dict:
     fields = {**cfg.train, "method": method, "episodes": cfg.episodes, "envs": cfg.envs, "seed": seed}
     if TRAINABLE[method].needs_experts:
-        fields["experts"] = str(_experts(cfg, out, seed, TrainConfig(**{**fields, "experts": "-"})))
-    log(f"training {method}, seed {seed} -> {run}")
-    Trainer(TrainConfig(**fields), run).run()
-    return run
+        fields["experts"] = str(out / "experts" / f"seed{seed}")
+    return fields
 
 
-def _experts(cfg: Table1Config, out: Path, seed: int, train_cfg) -> Path:
+def collect_seed_experts(out: str, config: dict, seed: int) -> str:
+    """A job: AIRL's Mean-shift demonstrations for ``seed`` (resumable)."""
+    from lamarl.learn.config import TrainConfig
     from lamarl.learn.experts import collect_experts, expert_spec
 
-    directory = out / "experts" / f"seed{seed}"
+    cfg = Table1Config(**config)
+    train_cfg = TrainConfig(**{**_train_fields(cfg, Path(out), "airl", seed), "experts": "-"})
+    directory = Path(out) / "experts" / f"seed{seed}"
     spec = expert_spec(
         train_cfg.task,
         controller="meanshift",
@@ -97,12 +88,36 @@ def _experts(cfg: Table1Config, out: Path, seed: int, train_cfg) -> Path:
         command="lamarl experiment table1",
     )
     collect_experts(directory, spec)
-    return directory
+    return str(directory)
 
 
-def run_table1(cfg: Table1Config, out: Path, log: Callable[[str], None] = lambda _: None) -> dict:
-    """Train, evaluate and aggregate; returns the ``table.json`` document."""
+def evaluate_seed(out: str, config: dict, seed: int) -> str:
+    """A job: every method of ``seed`` on every shape from the same starts -> ``eval/seed<s>.json``."""
     from lamarl.experiments.compare import compare
+
+    cfg = Table1Config(**config)
+    path = Path(out) / "eval" / f"seed{seed}.json"
+    refs = {m: str(Path(out) / "runs" / f"{m}__seed{seed}") if m in TRAINABLE else m for m in cfg.methods}
+    table = compare(list(refs.values()), list(cfg.shapes), protocol=cfg.protocol, steps=cfg.steps, seed=seed)
+    doc = {m: [r.to_dict() for r in table[ref]] for m, ref in refs.items()}
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2))
+    tmp.replace(path)
+    return str(path)
+
+
+def run_table1(
+    cfg: Table1Config,
+    out: Path,
+    log: Callable[[str], None] = lambda _: None,
+    *,
+    workers: int = 1,
+    ray_address: str | None = None,
+    threads: int = 1,
+) -> dict:
+    """Collect, train, evaluate (each phase a set of independent jobs: :mod:`lamarl.experiments.jobs`)
+    and aggregate from the files; returns the ``table.json`` document."""
+    from lamarl.experiments.jobs import Job, run_jobs
 
     cfg.check()
     out = Path(out)
@@ -112,17 +127,36 @@ def run_table1(cfg: Table1Config, out: Path, log: Callable[[str], None] = lambda
         raise ConfigError(f"{out} holds a Table I run with other settings; use another -o")
     saved.write_text(cfg.model_dump_json(indent=2))
     (out / "eval").mkdir(exist_ok=True)
-    for seed in cfg.seeds:
-        path = out / "eval" / f"seed{seed}.json"
-        if path.is_file():
-            continue
-        refs = {m: str(_train(cfg, out, m, seed, log)) if m in TRAINABLE else m for m in cfg.methods}
-        log(f"evaluating seed {seed}")
-        table = compare(list(refs.values()), list(cfg.shapes), protocol=cfg.protocol, steps=cfg.steps, seed=seed)
-        doc = {m: [r.to_dict() for r in table[ref]] for m, ref in refs.items()}
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=2))
-        tmp.replace(path)
+    config = json.loads(cfg.model_dump_json())
+    todo = [s for s in cfg.seeds if not (out / "eval" / f"seed{s}.json").is_file()]
+    trained = [m for m in cfg.methods if m in TRAINABLE]
+    here = __name__
+    phases = [
+        [
+            Job(f"experts, seed {s}", f"{here}:collect_seed_experts", {"out": str(out), "config": config, "seed": s})
+            for s in todo
+            if any(TRAINABLE[m].needs_experts for m in trained)
+        ],
+        [
+            Job(
+                f"train {m}, seed {s}",
+                "lamarl.experiments.jobs:train_run",
+                {
+                    "run_dir": str(out / "runs" / f"{m}__seed{s}"),
+                    "fields": _train_fields(cfg, out, m, s),
+                    "label": f"{m} seed {s}",
+                },
+            )
+            for s in todo
+            for m in trained
+        ],
+        [
+            Job(f"evaluate seed {s}", f"{here}:evaluate_seed", {"out": str(out), "config": config, "seed": s})
+            for s in todo
+        ],
+    ]
+    for jobs in phases:
+        run_jobs(jobs, workers=workers, ray_address=ray_address, threads=threads, log=log)
     doc = aggregate(cfg, [json.loads((out / "eval" / f"seed{s}.json").read_text()) for s in cfg.seeds])
     (out / "table.json").write_text(json.dumps(doc, indent=2))
     (out / "table.md").write_text(to_markdown(doc))
