@@ -347,6 +347,24 @@ def _seed_list(seeds: str) -> tuple[int, ...]:
     return values
 
 
+@experiment_app.command("report")
+def report(
+    directories: list[Path] = typer.Argument(
+        ..., help="experiment directories (table1, compare, prior-ablation, prompt-ablation)"
+    ),
+    out: Path = typer.Option(..., "-o", "--out", help="folder of the page (README.md) and its figures"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """One markdown page of results: Table I, Fig. 5, Fig. 6 and SE, Table II, with commands and machines."""
+    from lamarl.experiments.report import kind_of, write_report
+
+    page = write_report(directories, out)
+    if json_out:
+        emit_json({"page": str(page), "sections": {str(d): kind_of(d) for d in directories}})
+    else:
+        stderr.print(f"wrote {page}")
+
+
 @experiment_app.command("curves")
 def curves(
     runs: list[Path] = typer.Argument(..., help="training run directories (each with eval.csv)"),

@@ -107,6 +107,9 @@ def run_prior_ablation(
     if saved.is_file() and json.loads(saved.read_text()) != json.loads(cfg.model_dump_json()):
         raise ConfigError(f"{out} holds a prior ablation with other settings; use another -o")
     saved.write_text(cfg.model_dump_json(indent=2))
+    from lamarl.experiments.report import record_invocation
+
+    record_invocation(out)
     runs = {(arm, seed): out / "runs" / f"{arm}__seed{seed}" for seed in cfg.seeds for arm in ARMS}
     jobs = [
         Job(

@@ -320,6 +320,9 @@ def run_prompt_ablation(
                 f"{out} holds a run with {previous.get('identity')}; this run has {config.identity()}: use another --out"
             )
     config_path.write_text(json.dumps({"identity": config.identity(), "config": config.model_dump()}, indent=2) + "\n")
+    from lamarl.experiments.report import record_invocation
+
+    record_invocation(out)
     results_path = out / "results.jsonl"
     lost_path = out / "lost.jsonl"
     records = _read_results(results_path)

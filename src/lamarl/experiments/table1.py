@@ -126,6 +126,9 @@ def run_table1(
     if saved.is_file() and json.loads(saved.read_text()) != json.loads(cfg.model_dump_json()):
         raise ConfigError(f"{out} holds a Table I run with other settings; use another -o")
     saved.write_text(cfg.model_dump_json(indent=2))
+    from lamarl.experiments.report import record_invocation
+
+    record_invocation(out)
     (out / "eval").mkdir(exist_ok=True)
     config = json.loads(cfg.model_dump_json())
     todo = [s for s in cfg.seeds if not (out / "eval" / f"seed{s}.json").is_file()]
