@@ -132,7 +132,8 @@ def run_table1(
     (out / "eval").mkdir(exist_ok=True)
     config = json.loads(cfg.model_dump_json())
     todo = [s for s in cfg.seeds if not (out / "eval" / f"seed{s}.json").is_file()]
-    trained = [m for m in cfg.methods if m in TRAINABLE]
+    # the longest runs first (AIRL trains a discriminator too), so a pool is not left waiting on one at the end
+    trained = sorted((m for m in cfg.methods if m in TRAINABLE), key=lambda m: not TRAINABLE[m].needs_experts)
     here = __name__
     phases = [
         [
