@@ -140,7 +140,12 @@ def train(
     shapes: str | None = typer.Option(
         None, "--shapes", help="training shapes: comma list of letters, plus, image files (default A..Z)"
     ),
-    robots: int = typer.Option(30, "--robots", min=1, help="swarm size n_robot"),
+    robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size n_robot (default 30)"),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="a YAML or JSON file of TrainConfig fields (task fields under 'task:'); flags given beside it win",
+    ),
     settings: list[str] = typer.Option(
         [],
         "--set",
@@ -153,7 +158,7 @@ def train(
     json_out: bool = JsonOpt,
 ) -> None:
     """Train a shared-parameter MADDPG policy for shape assembly; --resume continues a run."""
-    from lamarl.learn.config import preset_values
+    from lamarl.learn.config import preset_values, read_config_file, write_config_file
     from lamarl.learn.train import TrainConfig, Trainer
     from lamarl.shapes import LETTERS, parse_shape_list
     from lamarl.tasks.assembly import AssemblyConfig
@@ -185,15 +190,20 @@ def train(
         experts=str(experts) if experts else None,
     )
     top, task_fields = _parse_set(settings)
-    fields = {**{k: v for k, v in given.items() if v is not None}, **top}
+    from_file = read_config_file(config) if config is not None else {}
+    file_task = from_file.pop("task", None) or {}
+    fields = {**from_file, **{k: v for k, v in given.items() if v is not None}, **top}
+    task_given = {"shapes": parse_shape_list(shapes) if shapes else None, "n_robots": robots}
+    task_fields = {**file_task, **{k: v for k, v in task_given.items() if v is not None}, **task_fields}
     try:
         layout = fields.get("obs_layout") or preset_values(fields.get("preset", "tuned"))["obs_layout"]
         task = AssemblyConfig(
-            obs_layout=layout,
-            shapes=parse_shape_list(shapes) if shapes else LETTERS,
-            n_robots=robots,
-            max_steps=fields.get("episode_length", TrainConfig.model_fields["episode_length"].default),
-            **task_fields,
+            **{
+                "obs_layout": layout,
+                "shapes": LETTERS,
+                "max_steps": fields.get("episode_length", TrainConfig.model_fields["episode_length"].default),
+                **task_fields,
+            }
         )
         cfg = TrainConfig(**fields, task=task)
     except ValueError as exc:
@@ -202,6 +212,8 @@ def train(
         raise ConfigError(f"invalid option {validation_message(exc)}") from None
     directory = out or default_run_dir("assembly", cfg.method, Path(cfg.functions).name, cfg.seed)
     trainer = Trainer(cfg, directory, unique=out is None)
+    if config is not None and config.suffix.lower() != ".json":  # config.json is always there
+        write_config_file(cfg, trainer.run_dir / f"config{config.suffix.lower()}")
     stderr.print(f"training {cfg.method} ({cfg.preset} preset, bundle {cfg.functions}) -> {trainer.run_dir}")
     _run(trainer, json_out, log_every)
 

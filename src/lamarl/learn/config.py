@@ -200,3 +200,52 @@ def alpha_at(cfg: TrainConfig, update: int) -> float:
     if cfg.alpha == 0:
         return 0.0
     return cfg.alpha_warmup if update < cfg.alpha_warmup_updates else cfg.alpha
+
+
+# ---------------------------------------------------------------------------------------------- config files
+CONFIG_SUFFIXES = (".yaml", ".yml", ".json")
+
+
+def read_config_file(path) -> dict[str, Any]:
+    """The settings of a YAML or JSON file: TrainConfig fields, with the task's under ``task:``. Unknown
+    fields are refused when the config is built (with the field's name)."""
+    from pathlib import Path
+
+    path = Path(path)
+    if path.suffix.lower() not in CONFIG_SUFFIXES:
+        raise ConfigError(f"--config takes a .yaml, .yml or .json file, got {path.name!r}")
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    text = path.read_text(encoding="utf-8")
+    try:
+        if path.suffix.lower() == ".json":
+            import json
+
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as exc:  # yaml.YAMLError / json.JSONDecodeError: say where
+        raise ConfigError(f"{path} is not valid {path.suffix[1:].upper()}: {str(exc).splitlines()[0]}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict) or ("task" in data and not isinstance(data["task"], dict | None)):
+        raise ConfigError(f"{path} must hold a mapping of TrainConfig fields (and a 'task' mapping)")
+    return dict(data)
+
+
+def write_config_file(cfg: TrainConfig, path) -> None:
+    """The resolved config (every field explicit) in the format of ``path``'s suffix: ``--config`` reads it
+    back to the same run settings."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    data = cfg.model_dump(mode="json")
+    if path.suffix.lower() == ".json":
+        path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    else:
+        import yaml
+
+        path.write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")

@@ -1,0 +1,59 @@
+"""lamarl train --config FILE: every hyperparameter from a YAML or JSON file, flags override it, and the run
+directory keeps the resolved config in the file's format (which --config reads back to the same run)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+from conftest import TINY
+from typer.testing import CliRunner
+
+from lamarl.cli import app
+from lamarl.errors import ConfigError
+from lamarl.learn.config import TrainConfig, read_config_file
+
+runner = CliRunner()
+
+
+def _tiny(**more) -> dict:
+    data = {k: v for k, v in TINY.items() if k != "eval_shapes"}
+    data["eval_shapes"] = ["R"]
+    return {**data, **more}
+
+
+def test_config_file_sets_everything_and_flags_win(tmp_path):
+    path = tmp_path / "run.yaml"
+    settings = _tiny(
+        episodes=6, lr_critic=5e-4, gamma=0.9, hidden=32, layers=2, task={"area": 2.0, "shapes": ["R", "L"]}
+    )
+    path.write_text(yaml.safe_dump(settings))
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["train", "--config", str(path), "--episodes", "2", "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    cfg = TrainConfig.model_validate_json((out / "config.json").read_text())
+    assert cfg.episodes == 2 and cfg.lr_critic == 5e-4 and cfg.gamma == 0.9 and cfg.hidden == 32
+    assert cfg.task.area == 2.0 and cfg.task.shapes == ("R", "L")
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["episodes"] == 2 and saved["task"]["area"] == 2.0
+    # the saved file reproduces the run's settings exactly
+    again = tmp_path / "again"
+    res = runner.invoke(app, ["train", "--config", str(out / "config.yaml"), "--out", str(again), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((again / "config.json").read_text()) == json.loads((out / "config.json").read_text())
+
+
+def test_bad_config_files_are_clear(tmp_path):
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("episodes: [1, 2\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        read_config_file(broken)
+    with pytest.raises(ConfigError, match="does not exist"):
+        read_config_file(tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match=r"\.yaml, \.yml or \.json"):
+        read_config_file(tmp_path / "run.toml")
+    unknown = tmp_path / "unknown.json"
+    unknown.write_text(json.dumps({"learning_rate": 0.1}))
+    res = runner.invoke(app, ["train", "--config", str(unknown), "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "learning_rate" in str(res.exception)
