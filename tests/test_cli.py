@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from PIL import Image
 from typer.testing import CliRunner
@@ -165,6 +166,23 @@ def test_gif_honours_the_frame_rate(tmp_path):
         assert result.exit_code == 0, result.output
         with Image.open(gif) as img:
             assert img.info["duration"] == pytest.approx(1000 / fps, abs=1)  # milliseconds per frame
+
+
+def test_mp4_and_gif_at_the_requested_size_and_rate(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio.v3 as iio
+
+    mp4, gif = tmp_path / "run.mp4", tmp_path / "run.gif"
+    args = ["eval", "--controller", "meanshift", "--shapes", "R", "--steps", "20", "--size", "200", "--fps", "8"]
+    result = runner.invoke(app, [*args, "--mp4", str(mp4), "--gif", str(gif), "--json"])
+    assert result.exit_code == 0, result.output
+    video = iio.imread(mp4)
+    assert video.shape == (5, 200, 200, 3) and iio.immeta(mp4)["fps"] == pytest.approx(8)
+    assert iio.imread(gif).shape == (5, 200, 200, 3)
+    # trails coloured by speed: the later frames hold more than the grey cells and the blue disks
+    assert len(np.unique(video[-1].reshape(-1, 3) // 32, axis=0)) > len(
+        np.unique(video[0].reshape(-1, 3) // 32, axis=0)
+    )
 
 
 def test_eval_pictures_show_the_rollouts_of_the_table(tmp_path):

@@ -171,10 +171,14 @@ def animate(
     every: int = 5,
     fps: float = 15,
     title: str = "",
+    velocities: np.ndarray | None = None,
+    size: int = 480,
+    trail: int = 30,
 ) -> Path:
-    """GIF (imageio) or MP4 (needs imageio-ffmpeg) of one env; ``positions`` ``[T + 1, N, 2]``.
-
-    Every ``every``-th simulation step becomes a frame, shown for ``1 / fps`` seconds."""
+    """GIF (imageio) or MP4 (imageio-ffmpeg, which ships its own ffmpeg) of one env; ``positions``
+    ``[T + 1, N, 2]``. Every ``every``-th simulation step becomes a frame, shown for ``1 / fps`` seconds,
+    ``size`` x ``size`` pixels (an odd size is rounded up: H.264 wants even sides). With ``velocities``,
+    each robot draws the last ``trail`` steps of its path coloured by speed, as the paper's figures do."""
     import imageio.v2 as imageio
 
     path = Path(path)
@@ -185,18 +189,30 @@ def animate(
             import imageio_ffmpeg  # noqa: F401 (imported only to see that it is installed)
         except ImportError:
             raise ConfigError("MP4 output needs imageio-ffmpeg: pip install 'lamarl[video]' (or use --gif)") from None
+    if size < 64:
+        raise ConfigError(f"video size must be at least 64 pixels, got {size}")
+    size += size % 2
+    speed = np.linalg.norm(velocities, axis=-1) if velocities is not None else None
+    norm = plt.Normalize(0, max(float(speed.max()), 1e-6)) if speed is not None else None
     frames = []
-    fig, ax = plt.subplots(figsize=(4, 4), dpi=80)
+    fig = plt.figure(figsize=(size / 100, size / 100), dpi=100)
+    ax = fig.add_axes((0, 0, 1, 1))
     for t in range(0, positions.shape[0], every):
         ax.clear()
         _draw_cells(ax, cells_per_frame[t], l_cell_per_frame[t])
+        if speed is not None and t > 0:
+            start = max(0, t - trail)
+            seg = positions[start : t + 1]
+            lines = np.stack([seg[:-1], seg[1:]], axis=2).reshape(-1, 2, 2)
+            lc = LineCollection(lines, cmap="viridis", norm=norm, linewidths=1.0)
+            lc.set_array(speed[start + 1 : t + 1].reshape(-1))
+            ax.add_collection(lc)
         _draw_disks(ax, positions[t], r_avoid, facecolors="tab:blue", alpha=0.8)
         ax.set_xlim(-arena_half, arena_half)
         ax.set_ylim(-arena_half, arena_half)
         ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
-        ax.set_title(f"{title} t={t}", fontsize=8)
+        ax.axis("off")
+        ax.text(0.02, 0.97, f"{title} t={t}", transform=ax.transAxes, fontsize=8, va="top")
         fig.canvas.draw()
         frames.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     plt.close(fig)
@@ -204,7 +220,7 @@ def animate(
     if path.suffix.lower() == ".gif":
         imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)  # imageio's pillow plugin: milliseconds
     else:
-        imageio.mimsave(path, frames, fps=fps)
+        imageio.mimsave(path, frames, fps=fps, macro_block_size=2)
     return path
 
 
@@ -234,6 +250,7 @@ def write_media(
     mp4: Path | None,
     title: str,
     fps: float = 15,
+    size: int = 480,
 ) -> list[str]:
     """Trajectory panels (one per shape) and an animation of env 0 of the rollouts that made the table.
 
@@ -258,7 +275,8 @@ def write_media(
     for video in (gif, mp4):
         if video:
             f = frames[0]
+            cells, l_cells = [r.cells for r in f], [r.l_cell for r in f]
             written.append(
-                str(animate(pos[0], [r.cells for r in f], [r.l_cell for r in f], video, r_avoid, title=title, fps=fps))
+                str(animate(pos[0], cells, l_cells, video, r_avoid, title=title, fps=fps, velocities=vel[0], size=size))
             )
     return written

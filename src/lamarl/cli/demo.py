@@ -17,6 +17,10 @@ def demo(
     out: Path | None = typer.Option(None, "--out", help="run directory (default runs/assembly__demo__<seed>__<time>)"),
     seed: int = SeedOpt,
     steps: int = typer.Option(200, "--steps", min=1, help="steps per shape"),
+    gif: bool = typer.Option(True, "--gif/--no-gif", help="a GIF per method"),
+    mp4: bool = typer.Option(False, "--mp4", help="also an MP4 per method (needs lamarl[video])"),
+    fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second (a frame every 5 steps)"),
+    size: int = typer.Option(480, "--size", min=64, help="animation width and height in pixels"),
     json_out: bool = JsonOpt,
 ) -> None:
     """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift and the shipped LAMARL
@@ -49,9 +53,11 @@ def demo(
             steps,
             config.r_avoid,
             png=directory / f"{name}_trajectories.png",
-            gif=directory / f"{name}.gif",
-            mp4=None,
+            gif=directory / f"{name}.gif" if gif else None,
+            mp4=directory / f"{name}.mp4" if mp4 else None,
             title=name,
+            fps=fps,
+            size=size,
         )
         doc["methods"][name] = [r.to_dict() for r in results]
         report.append(f"## {name}\n\n{markdown(*result_rows(results))}")

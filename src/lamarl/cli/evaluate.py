@@ -34,7 +34,9 @@ def evaluate(
     robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size (default: the policy's, or 30)"),
     png: Path | None = typer.Option(None, "--png", help="trajectory panels of the table's rollouts (env 0)"),
     gif: Path | None = typer.Option(None, "--gif", help="animation (env 0): the first shape, or the whole sequence"),
-    fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second"),
+    mp4: Path | None = typer.Option(None, "--mp4", help="the same animation as MP4 (needs lamarl[video])"),
+    fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second (a frame every 5 steps)"),
+    size: int = typer.Option(480, "--size", min=64, help="animation width and height in pixels"),
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
 ) -> None:
@@ -62,7 +64,7 @@ def evaluate(
         task_cfg = AssemblyConfig.model_validate({**task_cfg.model_dump(), "n_robots": robots})
     names = parse_shape_list(shapes)
     check_shapes(names, task_cfg)
-    record = bool(png or gif)
+    record = bool(png or gif or mp4)
     reward_fn = bundle.reward if bundle is not None else None
     with Progress(
         TextColumn("[bold]eval"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=stderr
@@ -99,7 +101,9 @@ def evaluate(
             runs = [(run, task.regions)]
     rows = results + ([average_row(results)] if len(results) > 1 else [])
     media = (
-        write_media(runs, steps, task_cfg.r_avoid, png=png, gif=gif, mp4=None, title=name, fps=fps) if record else []
+        write_media(runs, steps, task_cfg.r_avoid, png=png, gif=gif, mp4=mp4, title=name, fps=fps, size=size)
+        if record
+        else []
     )
     if json_out:
         emit_json(

@@ -91,6 +91,7 @@ def simulate(
     mp4: Path | None = typer.Option(None, "--mp4", help="write an animation of env 0 (MP4, needs imageio-ffmpeg)"),
     png: Path | None = typer.Option(None, "--png", help="write trajectory panels of env 0 (PNG)"),
     fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second (a frame every 5 steps)"),
+    size: int = typer.Option(480, "--size", min=64, help="animation width and height in pixels"),
     obs_layout: str = typer.Option("paper", "--obs-layout", help="paper (190) or official (192)"),
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
@@ -116,7 +117,17 @@ def simulate(
         record=bool(gif or mp4 or png),
     )
     media = (
-        write_media([(run, task.regions)], steps, config.r_avoid, png=png, gif=gif, mp4=mp4, title=controller, fps=fps)
+        write_media(
+            [(run, task.regions)],
+            steps,
+            config.r_avoid,
+            png=png,
+            gif=gif,
+            mp4=mp4,
+            title=controller,
+            fps=fps,
+            size=size,
+        )
         if (gif or mp4 or png)
         else []
     )
