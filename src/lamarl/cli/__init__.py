@@ -1,4 +1,4 @@
-"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, generate, demo, experiment.
+"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, export, generate, demo, experiment.
 
 Every command has ``--help``; user errors print one line (``error: ...``) and exit with code 2;
 ``--json`` prints exactly one JSON document on stdout (progress goes to stderr).
@@ -23,9 +23,9 @@ app = typer.Typer(
 
 
 def _register_all() -> None:
-    from lamarl.cli import demo, evaluate, experiment, experts, functions, generate, shapes, simulate, train
+    from lamarl.cli import demo, evaluate, experiment, experts, export, functions, generate, shapes, simulate, train
 
-    for command in (shapes, simulate, functions, experts, train, evaluate, generate, demo, experiment):
+    for command in (shapes, simulate, functions, experts, train, evaluate, export, generate, demo, experiment):
         command.register(app)
 
 
