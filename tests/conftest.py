@@ -10,6 +10,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from lamarl.sim.physics import PhysicsConfig
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 torch.set_num_threads(1)
@@ -37,6 +38,9 @@ def make_task(
     E, N, _ = pos.shape
     vel = torch.zeros_like(pos) if vel is None else t32(vel).reshape(E, N, 2)
     cfg_kwargs.setdefault("shapes", ("plus",))
+    # the default swarm's sizes, whatever N: hand-built scenes place robots in its 4.8 m arena
+    cfg_kwargs.setdefault("area", 1.6)
+    cfg_kwargs.setdefault("physics", PhysicsConfig(arena_half=2.4, body_radius=0.035))
     cfg = AssemblyConfig(n_robots=N, **cfg_kwargs)
     task = AssemblyTask(cfg, n_envs=E)
     task.reset(seed=0)

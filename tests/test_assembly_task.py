@@ -80,10 +80,27 @@ def test_config_validation():
 
 
 def test_infeasible_swarm_is_refused_unless_disabled():
-    with pytest.raises(InfeasibleShape, match="at most 40 robots"):
-        AssemblyTask(AssemblyConfig(shapes="R", n_robots=200))
-    task = AssemblyTask(AssemblyConfig(shapes="R", n_robots=200, check_feasible=False))
+    with pytest.raises(InfeasibleShape, match="at most 40 robots"):  # an explicit size is checked
+        AssemblyTask(AssemblyConfig(shapes="R", n_robots=200, area=1.6))
+    task = AssemblyTask(AssemblyConfig(shapes="R", n_robots=200, area=1.6, check_feasible=False))
     assert task.reset(seed=0)[0].shape == (1, 200, 190)
+
+
+@pytest.mark.parametrize("swarm", [dict(n_robots=1000), dict(n_robots=8, r_avoid=0.5, r_sense=0.9), dict(n_robots=3)])
+def test_unset_sizes_keep_the_default_density(swarm):
+    cfg = AssemblyConfig(shapes="R", **swarm)
+    n, r = cfg.n_robots, cfg.r_avoid
+    assert cfg.area == pytest.approx(1.6 * (n / 30) * (r / 0.1) ** 2)  # area per robot / r_avoid^2 as at 30, 0.1
+    length = math.sqrt(cfg.area / 1.6)
+    assert cfg.physics.arena_half == pytest.approx(2.4 * length) and cfg.offset_range == pytest.approx(1.4 * length)
+    assert cfg.cell_size == pytest.approx(0.56 * r) and cfg.physics.body_radius == pytest.approx(0.35 * r)
+    task = AssemblyTask(cfg)  # feasible without extra flags
+    obs, _ = task.reset(seed=0)
+    assert obs.shape == (1, n, cfg.obs_dim) and task.pos.abs().max() <= cfg.physics.arena_half
+    assert AssemblyConfig.model_validate(cfg.model_dump()) == cfg  # the resolved sizes survive a round trip
+    default = AssemblyConfig()
+    assert (default.area, default.cell_size, default.physics.arena_half) == (1.6, 0.056, 2.4)
+    assert cfg.with_swarm(n_robots=30, r_avoid=0.1, r_sense=0.4).area == pytest.approx(1.6)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
@@ -480,7 +497,7 @@ def test_truncation_after_max_steps():
 
 
 def test_sequential_mode_advances_shape_index():
-    cfg = AssemblyConfig(shapes=("A", "B", "C"), n_robots=4, switch_every=3, max_steps=None)
+    cfg = AssemblyConfig(shapes=("A", "B", "C"), n_robots=4, area=1.6, switch_every=3, max_steps=None)
     task = AssemblyTask(cfg, n_envs=2)
     task.reset(seed=0)
     task.set_target(

@@ -55,7 +55,7 @@ def test_bad_shape_images_give_one_line_and_exit_2(tmp_path, make, message):
 
 
 def test_infeasible_swarm_is_a_clear_error():
-    result = lamarl("simulate", "--shape", "I", "--robots", "200", "--steps", "1")
+    result = lamarl("simulate", "--shape", "I", "--robots", "200", "--area", "1.6", "--steps", "1")
     assert result.returncode == 2
     assert "shape 'I' is too small for 200 robots" in result.stderr and "at most 40 robots fit" in result.stderr
 

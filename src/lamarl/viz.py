@@ -251,6 +251,7 @@ def write_media(
     title: str,
     fps: float = 15,
     size: int = 480,
+    arena_half: float = 2.4,
 ) -> list[str]:
     """Trajectory panels (one per shape) and an animation of env 0 of the rollouts that made the table.
 
@@ -270,13 +271,30 @@ def write_media(
     written = []
     if png:
         written.append(
-            str(plot_trajectories(np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, title=title))
+            str(
+                plot_trajectories(
+                    np.concatenate(pos), np.concatenate(vel), segments, png, r_avoid, arena_half=arena_half, title=title
+                )
+            )
         )
     for video in (gif, mp4):
         if video:
             f = frames[0]
             cells, l_cells = [r.cells for r in f], [r.l_cell for r in f]
             written.append(
-                str(animate(pos[0], cells, l_cells, video, r_avoid, title=title, fps=fps, velocities=vel[0], size=size))
+                str(
+                    animate(
+                        pos[0],
+                        cells,
+                        l_cells,
+                        video,
+                        r_avoid,
+                        arena_half=arena_half,
+                        title=title,
+                        fps=fps,
+                        velocities=vel[0],
+                        size=size,
+                    )
+                )
             )
     return written

@@ -25,11 +25,38 @@ JsonOpt = typer.Option(False, "--json", help="print one JSON document on stdout"
 DeviceOpt = typer.Option("cpu", "--device", help="cpu or cuda")
 
 
-def task_config(robots: int, r_avoid: float, r_sense: float, scaling: str, **extra) -> AssemblyConfig:
+SwarmRobotsOpt = typer.Option(None, "--robots", min=1, help="swarm size n_robot (default 30, or the setting's)")
+SwarmRAvoidOpt = typer.Option(None, "--r-avoid", help="collision radius r_avoid (m; default 0.1, or the setting's)")
+SwarmRSenseOpt = typer.Option(None, "--r-sense", help="sensing radius r_sense (m; default 0.4, or the setting's)")
+SettingOpt = typer.Option(
+    "simulation",
+    "--setting",
+    help="simulation | real-robots (the paper's 8 robots, r_avoid 0.5 m, r_sense 0.9 m); sizes keep the density",
+)
+
+
+def swarm_fields(setting: str | None, robots: int | None, r_avoid: float | None, r_sense: float | None) -> dict:
+    """The task fields of ``--setting`` (None: none) with the flags given beside it on top."""
+    from lamarl.tasks.assembly import SETTINGS
+
+    if setting is not None and setting not in SETTINGS:
+        raise ConfigError(f"--setting must be one of {', '.join(SETTINGS)}, got {setting!r}")
+    given = {"n_robots": robots, "r_avoid": r_avoid, "r_sense": r_sense}
+    return {**SETTINGS.get(setting, {}), **{k: v for k, v in given.items() if v is not None}}
+
+
+def task_config(
+    robots: int | None,
+    r_avoid: float | None,
+    r_sense: float | None,
+    scaling: str,
+    setting: str = "simulation",
+    **extra,
+) -> AssemblyConfig:
     if scaling not in ("area", "height"):
         raise ConfigError(f"--scaling must be 'area' or 'height', got {scaling!r}")
     try:
-        return AssemblyConfig(n_robots=robots, r_avoid=r_avoid, r_sense=r_sense, scaling=scaling, **extra)
+        return AssemblyConfig(**swarm_fields(setting, robots, r_avoid, r_sense), scaling=scaling, **extra)
     except ValueError as exc:  # pydantic validation error -> one line
         raise ConfigError(f"invalid option {validation_message(exc)}") from None
 

@@ -8,7 +8,17 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from lamarl.cli.common import DeviceOpt, JsonOpt, SeedOpt, check_shapes, emit_json, results_table, set_threads, stderr
+from lamarl.cli.common import (
+    DeviceOpt,
+    JsonOpt,
+    SeedOpt,
+    check_shapes,
+    emit_json,
+    results_table,
+    set_threads,
+    stderr,
+    swarm_fields,
+)
 from lamarl.errors import ConfigError
 from lamarl.methods import CONTROLLERS, choices
 
@@ -31,7 +41,12 @@ def evaluate(
     steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
     seed: int = SeedOpt,
     envs: int = typer.Option(1, "--envs", min=1, help="independent initial states per shape"),
-    robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size (default: the policy's, or 30)"),
+    robots: int | None = typer.Option(
+        None, "--robots", min=1, help="swarm size (default: the policy's, or 30); the sizes keep the density"
+    ),
+    setting: str | None = typer.Option(
+        None, "--setting", help="simulation | real-robots (default: the policy's own; sizes keep the density)"
+    ),
     png: Path | None = typer.Option(None, "--png", help="trajectory panels of the table's rollouts (env 0)"),
     gif: Path | None = typer.Option(None, "--gif", help="animation (env 0): the first shape, or the whole sequence"),
     mp4: Path | None = typer.Option(None, "--mp4", help="the same animation as MP4 (needs lamarl[video])"),
@@ -60,8 +75,8 @@ def evaluate(
     make, task_cfg = resolve(policy or controller, bundle=bundle)
     name = f"policy {policy}" if policy else controller
     task_cfg = (task_cfg or AssemblyConfig()).model_copy(update={"max_steps": None})
-    if robots is not None:
-        task_cfg = AssemblyConfig.model_validate({**task_cfg.model_dump(), "n_robots": robots})
+    if robots is not None or setting is not None:
+        task_cfg = task_cfg.with_swarm(**swarm_fields(setting, robots, None, None))
     names = parse_shape_list(shapes)
     check_shapes(names, task_cfg)
     record = bool(png or gif or mp4)
@@ -101,7 +116,18 @@ def evaluate(
             runs = [(run, task.regions)]
     rows = results + ([average_row(results)] if len(results) > 1 else [])
     media = (
-        write_media(runs, steps, task_cfg.r_avoid, png=png, gif=gif, mp4=mp4, title=name, fps=fps, size=size)
+        write_media(
+            runs,
+            steps,
+            task_cfg.r_avoid,
+            png=png,
+            gif=gif,
+            mp4=mp4,
+            title=name,
+            fps=fps,
+            size=size,
+            arena_half=task_cfg.physics.arena_half,
+        )
         if record
         else []
     )

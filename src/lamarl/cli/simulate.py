@@ -11,11 +11,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from lamarl.cli.common import (
     DeviceOpt,
     JsonOpt,
-    RAvoidOpt,
-    RobotsOpt,
-    RSenseOpt,
     ScalingOpt,
     SeedOpt,
+    SettingOpt,
+    SwarmRAvoidOpt,
+    SwarmRobotsOpt,
+    SwarmRSenseOpt,
     check_shapes,
     emit_json,
     results_table,
@@ -79,9 +80,16 @@ def run_sequence(
 def simulate(
     controller: str = typer.Option("meanshift", "--controller", help=choices(CONTROLLERS)),
     shape: list[str] = typer.Option(["R"], "--shape", help="target shape; repeat for a sequence (Fig. 5)"),
-    robots: int = RobotsOpt,
-    r_avoid: float = RAvoidOpt,
-    r_sense: float = RSenseOpt,
+    robots: int | None = SwarmRobotsOpt,
+    r_avoid: float | None = SwarmRAvoidOpt,
+    r_sense: float | None = SwarmRSenseOpt,
+    setting: str = SettingOpt,
+    area: float | None = typer.Option(
+        None,
+        "--area",
+        min=0.001,
+        help="shape area (m^2); default: the default density (1.6 m^2 for 30 robots at 0.1 m)",
+    ),
     scaling: str = ScalingOpt,
     steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
     seed: int = SeedOpt,
@@ -104,7 +112,7 @@ def simulate(
         raise ConfigError(f"--gif path must end in .gif, got {gif.name!r}")
     if mp4 and mp4.suffix.lower() != ".mp4":
         raise ConfigError(f"--mp4 path must end in .mp4, got {mp4.name!r}")
-    config = task_config(robots, r_avoid, r_sense, scaling, obs_layout=obs_layout)
+    config = task_config(robots, r_avoid, r_sense, scaling, setting, obs_layout=obs_layout, area=area)
     results, run, task = run_sequence(
         controller,
         list(shape),
@@ -127,18 +135,19 @@ def simulate(
             title=controller,
             fps=fps,
             size=size,
+            arena_half=config.physics.arena_half,
         )
         if (gif or mp4 or png)
         else []
     )
     total_steps = steps * len(shape)
-    speed = robots * envs * total_steps / max(run.sim_seconds, 1e-9)
+    speed = config.n_robots * envs * total_steps / max(run.sim_seconds, 1e-9)
     if json_out:
         emit_json(
             {
                 "controller": controller,
                 "functions": functions,
-                "robots": robots,
+                "robots": config.n_robots,
                 "envs": envs,
                 "steps_per_shape": steps,
                 "seed": seed,
@@ -152,7 +161,7 @@ def simulate(
     console = Console()
     console.print(
         results_table(
-            f"{controller} ({robots} robots, {steps} steps per shape, seed {seed})",
+            f"{controller} ({config.n_robots} robots, {steps} steps per shape, seed {seed})",
             results,
             show_reward=functions is not None,
         )

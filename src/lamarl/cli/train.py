@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
+from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr, swarm_fields
 from lamarl.errors import ConfigError, validation_message
 from lamarl.runs import default_run_dir
 
@@ -141,6 +141,9 @@ def train(
         None, "--shapes", help="training shapes: comma list of letters, plus, image files (default A..Z)"
     ),
     robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size n_robot (default 30)"),
+    setting: str | None = typer.Option(
+        None, "--setting", help="simulation | real-robots (the paper's 8 robots, r_avoid 0.5 m, r_sense 0.9 m)"
+    ),
     config: Path | None = typer.Option(
         None,
         "--config",
@@ -193,7 +196,7 @@ def train(
     from_file = read_config_file(config) if config is not None else {}
     file_task = from_file.pop("task", None) or {}
     fields = {**from_file, **{k: v for k, v in given.items() if v is not None}, **top}
-    task_given = {"shapes": parse_shape_list(shapes) if shapes else None, "n_robots": robots}
+    task_given = {"shapes": parse_shape_list(shapes) if shapes else None, **swarm_fields(setting, robots, None, None)}
     task_fields = {**file_task, **{k: v for k, v in task_given.items() if v is not None}, **task_fields}
     try:
         layout = fields.get("obs_layout") or preset_values(fields.get("preset", "tuned"))["obs_layout"]

@@ -51,7 +51,7 @@ from dataclasses import fields
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from lamarl.errors import ConfigError
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
@@ -62,8 +62,24 @@ ObsLayout = Literal["paper", "official"]
 InitMode = Literal["mixed", "arena", "cluster"]
 
 
+#: the default swarm, whose density every other swarm keeps unless sizes are given: 30 robots at
+#: r_avoid 0.1 m on 1.6 m^2 shapes (cells of 0.056 m, walls at +-2.4 m, bodies of 0.035 m)
+REFERENCE_ROBOTS, REFERENCE_R_AVOID, REFERENCE_AREA = 30, 0.1, 1.6
+#: named settings: the paper's simulation and its real robots (Section IV-D: 8 robots, r_avoid 0.5 m,
+#: r_sense 0.9 m, everything else as in simulation); sizes follow from the density rule
+SETTINGS: dict[str, dict] = {
+    "simulation": {"n_robots": 30, "r_avoid": 0.1, "r_sense": 0.4},
+    "real-robots": {"n_robots": 8, "r_avoid": 0.5, "r_sense": 0.9},
+}
+
+
 class AssemblyConfig(BaseModel):
-    """Configuration of the shape-assembly task; defaults are the paper's."""
+    """Configuration of the shape-assembly task; defaults are the paper's.
+
+    Sizes left unset scale with the swarm so that its density stays the default's: the shape's area with
+    ``n_robots * r_avoid^2`` (1.6 m^2 for 30 robots at 0.1 m), the lengths of the arena, the pose offset and
+    the start with its square root, the cell side and the robot body with ``r_avoid``. A size given
+    explicitly is kept (and the feasibility check still applies)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -81,11 +97,15 @@ class AssemblyConfig(BaseModel):
     obs_layout: ObsLayout = "paper"
     shapes: tuple[str, ...] = Field(LETTERS, min_length=1, description="target shapes (names or image paths)")
     scaling: Scaling = "area"
-    area: float = Field(1.6, gt=0, description="shape cell area (m^2) when scaling='area'")
+    area: float | None = Field(
+        None, gt=0, description="shape cell area (m^2) when scaling='area'; unset: 1.6 x (n/30) x (r_avoid/0.1)^2"
+    )
     height: float = Field(2.2, gt=0, description="shape height (m) when scaling='height'")
-    cell_size: float = Field(0.056, gt=0, description="approximate cell side l_cell (m)")
+    cell_size: float | None = Field(None, gt=0, description="approximate cell side l_cell (m); unset: 0.56 r_avoid")
     randomize_pose: bool = Field(True, description="random rotation and offset at reset")
-    offset_range: float = Field(1.4, ge=0, description="max shape-centre offset per axis (m)")
+    offset_range: float | None = Field(
+        None, ge=0, description="max shape-centre offset per axis (m); unset: 1.4 m at the default density"
+    )
     init_mode: InitMode = "mixed"
     init_speed: float = Field(0.5, ge=0, description="initial velocity U(-s, s) per component (m/s)")
     max_steps: int | None = Field(200, ge=1, description="truncate after this many steps (None: never)")
@@ -97,6 +117,39 @@ class AssemblyConfig(BaseModel):
     @classmethod
     def _tuple(cls, v):
         return (v,) if isinstance(v, str) else tuple(v)
+
+    @model_validator(mode="after")
+    def _scale_with_swarm(self) -> AssemblyConfig:
+        """Fill the unset sizes from the density rule (see the class docstring); a no-op at the defaults."""
+        robot = self.r_avoid / REFERENCE_R_AVOID
+        length = math.sqrt(self.n_robots / REFERENCE_ROBOTS) * robot
+        fill = {}
+        if self.area is None:
+            fill["area"] = REFERENCE_AREA * length**2
+        if self.cell_size is None:
+            fill["cell_size"] = 0.056 * robot
+        if self.offset_range is None:
+            fill["offset_range"] = 1.4 * length
+        given = self.physics.model_fields_set
+        physics = {}
+        if "arena_half" not in given:
+            physics["arena_half"] = 2.4 * length
+        if "body_radius" not in given:
+            physics["body_radius"] = 0.035 * robot
+        if physics and any(getattr(self.physics, k) != v for k, v in physics.items()):
+            fill["physics"] = self.physics.model_copy(update=physics)
+        for name, value in fill.items():  # a frozen model: set once, here, while it is being built
+            object.__setattr__(self, name, value)
+        return self
+
+    def with_swarm(self, **changes) -> AssemblyConfig:
+        """This config with ``changes`` (e.g. ``n_robots``, ``r_avoid``, ``r_sense``) and every size derived
+        again from the density rule (a policy trained at the default density, run with another swarm)."""
+        data = self.model_dump()
+        for size in ("area", "cell_size", "offset_range"):
+            data.pop(size)
+        data["physics"] = {k: v for k, v in data["physics"].items() if k not in ("arena_half", "body_radius")}
+        return AssemblyConfig.model_validate({**data, **changes})
 
     @property
     def functions_r_avoid(self) -> float:
@@ -270,8 +323,10 @@ class AssemblyTask:
         self._place_target(s, rot, off, idx)
         inner = half - cfg.physics.body_radius
         arena = self._uniform((n, N, 2), -inner, inner)
-        centre = self._uniform((n, 1, 2), -min(1.4, half - 1.0), min(1.4, half - 1.0))
-        cluster = (centre + self._uniform((n, N, 2), -1.0, 1.0)).clamp(-inner, inner)
+        scale = half / 2.4  # the start scales with the arena: a 2 m square in the default 4.8 m one
+        reach = min(1.4 * scale, half - 1.0 * scale)
+        centre = self._uniform((n, 1, 2), -reach, reach)
+        cluster = (centre + self._uniform((n, N, 2), -scale, scale)).clamp(-inner, inner)
         if cfg.init_mode == "arena":
             use_arena = torch.ones(n, 1, 1, dtype=torch.bool, device=self.device)
         elif cfg.init_mode == "cluster":
