@@ -9,9 +9,9 @@ Measures robot-steps per second (n_envs * n_robots * steps / wall time) for
 
 Actions are uniform random in [-1, 1]^2, drawn inside the timed loop (cheap next to the step). Each
 number is the median over several repeats after one warm-up step; one torch thread. Combinations whose
-estimated peak memory exceeds ``--max-gb`` (default 4) are skipped and marked in the table. Swarms larger
-than the shape allows (N = 100, 1000 at r_avoid 0.1) run with ``check_feasible=False``: the benchmark
-measures cost, not task quality.
+estimated peak memory exceeds ``--max-gb`` (default 4) are skipped and marked in the table. Every swarm
+runs on shapes of the default density (area ~ N r_avoid^2, cells of 0.056 m): a larger swarm has
+proportionally more cells, which is what a 1000-robot assembly costs.
 
 Usage::
 
@@ -36,7 +36,7 @@ from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 N_ROBOTS = (30, 100, 1000)
 N_ENVS = (1, 64, 1024)
-C_MAX = 500  # most cells of any built-in letter (plus: 500)
+C_MAX = 500  # most cells of any built-in letter at 30 robots (plus: 500); it grows like N at the default density
 
 
 def physics_bytes(E: int, N: int) -> float:
@@ -46,7 +46,7 @@ def physics_bytes(E: int, N: int) -> float:
 
 def task_bytes(E: int, N: int, M: int = 80) -> float:
     pair = 4.0 * E * N * N * 4  # cdist, masked copy, topk / bool masks
-    cells = 4.0 * E * N * C_MAX * 6  # cell distances, masked copy, bool masks, random keys / scores
+    cells = 4.0 * E * N * (C_MAX * N / 30) * 6  # cell distances, masked copy, bool masks, random keys / scores
     obs = 4.0 * E * N * (M * 4 + 200)  # gathered cell positions, observation pieces
     return physics_bytes(E, N) + pair + cells + obs
 
@@ -92,7 +92,7 @@ def bench_physics(E: int, N: int, device: torch.device, gen: torch.Generator, **
 
 
 def make_task(E: int, N: int, device: torch.device) -> AssemblyTask:
-    cfg = AssemblyConfig(n_robots=N, check_feasible=False, max_steps=None)
+    cfg = AssemblyConfig(n_robots=N, max_steps=None)
     task = AssemblyTask(cfg, n_envs=E, device=device)
     task.reset(seed=0)
     return task

@@ -47,6 +47,9 @@ def evaluate(
     setting: str | None = typer.Option(
         None, "--setting", help="simulation | real-robots (default: the policy's own; sizes keep the density)"
     ),
+    area: float | None = typer.Option(
+        None, "--area", min=0.001, help="shape area (m^2) to evaluate on (default: the policy's, or the density rule)"
+    ),
     png: Path | None = typer.Option(None, "--png", help="trajectory panels of the table's rollouts (env 0)"),
     gif: Path | None = typer.Option(None, "--gif", help="animation (env 0): the first shape, or the whole sequence"),
     mp4: Path | None = typer.Option(None, "--mp4", help="the same animation as MP4 (needs lamarl[video])"),
@@ -77,6 +80,8 @@ def evaluate(
     task_cfg = (task_cfg or AssemblyConfig()).model_copy(update={"max_steps": None})
     if robots is not None or setting is not None:
         task_cfg = task_cfg.with_swarm(**swarm_fields(setting, robots, None, None))
+    if area is not None:
+        task_cfg = task_cfg.model_copy(update={"area": area})
     names = parse_shape_list(shapes)
     check_shapes(names, task_cfg)
     record = bool(png or gif or mp4)
