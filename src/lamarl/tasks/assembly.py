@@ -480,8 +480,9 @@ class AssemblyTask:
         step = (count.float() - 1.0) / max(m - 1, 1)
         ranks = torch.where(count > m, torch.round(k * step), k.expand(E, N, m))
         mask = k.expand(E, N, m) < count
-        cum = valid.long().cumsum(-1).contiguous()
-        ids = torch.searchsorted(cum, (ranks.long() + 1).contiguous())
+        # int32 counts (exact below 2^31 cells) halve the memory traffic of the scan and the search
+        cum = valid.to(torch.int32).cumsum(-1, dtype=torch.int32)
+        ids = torch.searchsorted(cum, ranks.to(torch.int32) + 1).long()
         ids = ids.clamp_max(C - 1)
         return torch.where(mask, ids, torch.full_like(ids, -1)), mask
 
