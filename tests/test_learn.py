@@ -521,3 +521,23 @@ def test_shipped_baselines_load_with_their_training_settings(name):
     obs, _ = task.reset(seed=0)
     action = policy(task)
     assert action.shape == (1, 30, 2) and torch.isfinite(action).all()
+
+
+@pytest.mark.slow
+def test_shipped_real_robot_policy_runs_the_papers_real_swarm():
+    """The policy for the paper's real robots (8 robots, r_avoid 0.5 m, r_sense 0.9 m) keeps a quality floor
+    next to Mean-shift in the same setting (margins that hold on any machine)."""
+    import lamarl
+    from lamarl.evaluate import average_row
+    from lamarl.methods import resolve
+
+    policy = lamarl.load_policy("shipped-real-robots")
+    cfg = policy.task_config
+    assert (cfg.n_robots, cfg.r_avoid, cfg.r_sense) == (8, 0.5, 0.9) and cfg.area == pytest.approx(1.6 * 8 / 30 * 25)
+    shapes = ["R", "L", "T"]
+    ours, _ = lamarl.evaluate_shapes(lambda task: policy, shapes, cfg, steps=300, seed=0, n_envs=2)
+    make, _ = resolve("meanshift")
+    theirs, _ = lamarl.evaluate_shapes(make, shapes, cfg, steps=300, seed=0, n_envs=2)
+    ours, theirs = average_row(ours), average_row(theirs)
+    assert ours.m1_mean >= 0.8 * theirs.m1_mean
+    assert ours.collisions_per_step_last_100 <= 0.5

@@ -24,6 +24,7 @@ SHIPPED = {
     "shipped-authors": POLICY_DIR / "lamarl_authors.pt",
     "shipped-mdr": POLICY_DIR / "mdr.pt",  # Table I's MDR: the authors' manual reward, no prior
     "shipped-airl": POLICY_DIR / "airl.pt",  # Table I's AIRL: reward recovered from Mean-shift demonstrations
+    "shipped-real-robots": POLICY_DIR / "real_robots.pt",  # the paper's real robots (--setting real-robots)
 }
 
 

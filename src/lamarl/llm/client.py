@@ -399,7 +399,8 @@ class OpenAICompatibleClient:
             if deadline is not None and time.perf_counter() + pause + min(self.timeout_s, 1.0) > deadline:
                 break  # no time left for another attempt
             self._sleep(pause)
-        error = self._final_error(failure.error if failure else None, request, abandoned, deadline is not None)
+        out_of_time = deadline is not None and time.perf_counter() >= deadline - 0.05
+        error = self._final_error(failure.error if failure else None, request, abandoned, out_of_time)
         error.abandoned = abandoned
         raise error
 
