@@ -71,6 +71,21 @@ class Endless:
     chunk_delay_s: float = 0.02
 
 
+@dataclass
+class KeepAlive:
+    seconds: float
+
+
+def keep_alive(seconds: float) -> KeepAlive:
+    """A stream that sends only SSE comments (``: ping``) for ``seconds``, then ends without a reply."""
+    return KeepAlive(seconds)
+
+
+def error_event(message: str) -> Raw:
+    """A stream whose one event is an error (as llama.cpp and vLLM report a failure mid-reply)."""
+    return Raw(f'data: {{"error": {{"message": "{message}", "type": "server_error"}}}}\n\n', code=200)
+
+
 def cut(text: str) -> Cut:
     return Cut(text)
 
@@ -141,11 +156,11 @@ class ScriptedServer:
             def log_message(self, *args) -> None:  # keep test output clean
                 pass
 
-            def _send(self, code: int, body: str, headers: dict | None = None) -> None:
+            def _send(self, code: int, body: str, headers: dict | None = None, kind: str = "application/json") -> None:
                 data = body.encode()
                 try:
                     self.send_response(code)
-                    self.send_header("content-type", "application/json")
+                    self.send_header("content-type", kind)
                     self.send_header("content-length", str(len(data)))
                     for k, v in (headers or {}).items():
                         self.send_header(k, v)
@@ -182,6 +197,22 @@ class ScriptedServer:
                     with server._lock:
                         server.disconnects.append({"chunks": sent, "noticed_s": time.monotonic() - t0})
 
+            def _pings(self, seconds: float) -> None:
+                try:
+                    self.send_response(200)
+                    self.send_header("content-type", "text/event-stream")
+                    self.send_header("connection", "close")
+                    self.end_headers()
+                    self.close_connection = True
+                    end = time.monotonic() + seconds
+                    while time.monotonic() < end:
+                        self.wfile.write(b": ping\n\n")
+                        self.wfile.flush()
+                        time.sleep(0.05)
+                except (BrokenPipeError, ConnectionResetError):
+                    with server._lock:
+                        server.disconnects.append({"chunks": 0, "noticed_s": seconds})
+
             def do_GET(self) -> None:
                 if self.path.rstrip("/").endswith("/models"):
                     entry = {"id": server.model_id or "scripted", "object": "model", "owned_by": "scripted"}
@@ -217,7 +248,9 @@ class ScriptedServer:
                     err = {"error": {"message": action.message, "type": "scripted", "code": action.code}}
                     self._send(action.code, json.dumps(err), action.headers)
                 elif isinstance(action, Raw):
-                    self._send(action.code, action.body)
+                    self._send(action.code, action.body, kind="text/event-stream" if streamed else "application/json")
+                elif isinstance(action, KeepAlive):
+                    self._pings(action.seconds)
                 elif isinstance(action, Endless):
                     if not streamed:  # an unstreamed endless reply: hold the request, never answer
                         time.sleep(3600)

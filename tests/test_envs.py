@@ -55,6 +55,11 @@ def test_bad_arguments_are_clear():
         envs.parallel_env(**SMALL, render_mode="video")
     with pytest.raises(ConfigError, match="unknown environment"):
         envs.make("lamarl/assembly-v9")
-    env = envs.parallel_env(**SMALL)
+    env = envs.parallel_env(**{**SMALL, "shape": ["R", "plus"]})
     with pytest.raises(ConfigError, match="options"):
         env.reset(seed=0, options={"shape": "Q"})
+    for seed in range(5):  # the chosen shape at a pose that keeps it inside the walls
+        env.reset(seed=seed, options={"shape": "plus"})
+        s = env.task.state
+        assert int(s.shape_index[0]) == 1
+        assert s.cells[0][s.cell_valid[0]].abs().max() < env.task.config.physics.arena_half

@@ -525,7 +525,7 @@ def test_shipped_baselines_load_with_their_training_settings(name):
 
 @pytest.mark.slow
 def test_shipped_real_robot_policy_runs_the_papers_real_swarm():
-    """The policy for the paper's real robots (8 robots, r_avoid 0.5 m, r_sense 0.9 m) keeps a quality floor
+    """The policy for the paper's real robots (8 robots, collision distance 0.5 m, r_sense 0.9 m) keeps a quality floor
     next to Mean-shift in the same setting (margins that hold on any machine)."""
     import lamarl
     from lamarl.evaluate import average_row
@@ -533,7 +533,7 @@ def test_shipped_real_robot_policy_runs_the_papers_real_swarm():
 
     policy = lamarl.load_policy("shipped-real-robots")
     cfg = policy.task_config
-    assert (cfg.n_robots, cfg.r_avoid, cfg.r_sense) == (8, 0.5, 0.9) and cfg.area == pytest.approx(1.6 * 8 / 30 * 25)
+    assert (cfg.n_robots, cfg.r_avoid, cfg.r_sense) == (8, 0.25, 0.9) and cfg.area == pytest.approx(1.6 * 8 / 30 * 6.25)
     shapes = ["R", "L", "T"]
     ours, _ = lamarl.evaluate_shapes(lambda task: policy, shapes, cfg, steps=300, seed=0, n_envs=2)
     make, _ = resolve("meanshift")

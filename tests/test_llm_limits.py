@@ -16,6 +16,8 @@ from llm_server import (
     cut,
     delay,
     endless,
+    error_event,
+    keep_alive,
     official_reply,
     official_review_reply,
     review_reply,
@@ -28,6 +30,7 @@ from lamarl.functions.safety import Limits
 from lamarl.llm.client import (
     ChatRequest,
     LLMContextError,
+    LLMServerError,
     LLMTimeout,
     OpenAICompatibleClient,
     RetryPolicy,
@@ -94,6 +97,23 @@ def test_a_request_past_its_time_limit_is_closed_and_its_work_counted(tmp_path):
     assert log[-1]["event"] == "error" and log[-1]["abandoned"]["tokens"] == abandoned.tokens
 
 
+def test_keep_alive_comments_do_not_outlast_the_time_limit():
+    with ScriptedServer([keep_alive(30)]) as srv:
+        t0 = time.monotonic()
+        with pytest.raises(LLMTimeout, match="time limit"):
+            OpenAICompatibleClient("m", base_url=srv.url, timeout_s=5, retry=FAST).complete(request(timeout_s=1.0))
+        assert time.monotonic() - t0 < 3
+
+
+def test_an_error_event_inside_the_stream_is_a_server_error(tmp_path):
+    with ScriptedServer([error_event("the slot was cancelled")] * 2) as srv:
+        client = recorder(srv, tmp_path)
+        with pytest.raises(LLMServerError, match="mid-reply: the slot was cancelled") as info:
+            client.complete(request())
+    assert info.value.abandoned.requests == 2  # retried once, both counted
+    assert events(tmp_path / "llm" / "requests.jsonl")[-1]["event"] == "error"
+
+
 def test_a_slow_first_byte_within_the_timeout_is_waited_for_and_beyond_it_retried_once():
     with ScriptedServer([delay(0.4, "late but fine")]) as srv:
         seen = []
@@ -150,11 +170,24 @@ def test_the_server_identity_is_part_of_the_cache_key(tmp_path):
         reply = recorder(srv, tmp_path).complete(request())
         assert not reply.cached and reply.text == "from model b"
     servers = json.loads((tmp_path / "llm" / "cache" / "servers.json").read_text())
-    assert servers["m"]["reported"]["id"] == "gguf-b"
-    replay = RecordingClient(
-        None, log_path=tmp_path / "r.jsonl", cache_dir=tmp_path / "llm" / "cache", model="m", mode="replay"
-    )
-    assert replay.complete(request()).text == "from model b"  # replay uses the recorded identity
+    assert [i["reported"]["id"] for i in servers["m"]] == ["gguf-a", "gguf-b"]  # both kept: a shared cache
+    cache = tmp_path / "llm" / "cache"
+    replay = RecordingClient(None, log_path=tmp_path / "r.jsonl", cache_dir=cache, model="m", mode="replay")
+    assert replay.complete(request()).text == "from model b"  # the newest recording first
+
+
+def test_a_budgetless_request_that_cannot_fit_is_refused_and_transcript_keys_match_the_log(tmp_path, checker):
+    with ScriptedServer([]) as srv:
+        client = recorder(srv, tmp_path / "a", max_context=MIN_COMPLETION + 10)
+        with pytest.raises(LLMContextError):
+            client.complete(ChatRequest(model="m", messages=({"role": "user", "content": "x" * 600},)))
+        assert srv.requests == []
+    with ScriptedServer([analysis_reply(), code_reply(), review_reply()]) as srv:
+        out = tmp_path / "b"
+        assert generate(recorder(srv, out, max_context=100_000), ASSEMBLY, out, checker=checker).ok
+    logged = [e["key"] for e in events(out / "llm" / "requests.jsonl")]
+    transcript = [e["key"] for e in events(out / "llm" / "rounds.jsonl") if e["event"] == "reply"]
+    assert transcript == logged
 
 
 # ---------------------------------------------------------------------------------------------- the pipeline

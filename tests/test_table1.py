@@ -117,6 +117,10 @@ def test_a_failed_run_is_reported_and_the_others_are_kept(tmp_path):
     with pytest.raises(ExperimentError, match="1 of 2 runs failed.*broken"):
         run_jobs(jobs, workers=2)
     assert run_jobs(jobs[:1], workers=2)[0] == pytest.approx(6.353, abs=1e-3)
+    # a worker that dies outright costs its own job, not the others'
+    dying = [*jobs[:1], Job("dies", "os:_exit", {"status": 3}), *jobs[:1]]
+    with pytest.raises(ExperimentError, match=r"1 of 3 runs failed \(dies: the worker died \(exit code 3\)\)"):
+        run_jobs(dying, workers=2)
 
 
 @pytest.mark.slow

@@ -111,7 +111,9 @@ class RobotRuntime:
             return valid[np.argsort(-keys, kind="stable")[:m]]
         if n <= m:
             return valid
-        ranks = np.round(np.arange(m) * ((n - 1) / max(m - 1, 1))).astype(int)
+        # float32, as the simulator computes them: the rounding of k (n - 1) / (m - 1) depends on it
+        step = np.float32(n - 1) / np.float32(max(m - 1, 1))
+        ranks = np.round(np.arange(m, dtype=np.float32) * step).astype(int)
         return valid[ranks]
 
     # ------------------------------------------------------------------ action

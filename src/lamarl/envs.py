@@ -113,7 +113,9 @@ class AssemblyParallelEnv(ParallelEnv):
             index = choice if isinstance(choice, int) else names.index(choice) if choice in names else -1
             if not 0 <= index < len(names):
                 raise ConfigError(f"options['shape'] must be one of {names} or an index, got {choice!r}")
-            self.task.set_target(index, float(self.task.rotation[0]), self.task.offset[0])
+            reach = float(self.task._bank_offset[index])  # this shape's room in the arena
+            offset = self.task.offset[0].clone().clamp(-reach, reach)
+            self.task.set_target(index, float(self.task.rotation[0]), offset)
             obs = self.task.observation()
         self.agents = list(self.possible_agents)
         self._obs = obs[0].numpy()

@@ -31,7 +31,7 @@ SwarmRSenseOpt = typer.Option(None, "--r-sense", help="sensing radius r_sense (m
 SettingOpt = typer.Option(
     "simulation",
     "--setting",
-    help="simulation | real-robots (the paper's 8 robots, r_avoid 0.5 m, r_sense 0.9 m); sizes keep the density",
+    help="simulation | real-robots (the paper's 8 robots: collision distance 0.5 m, r_sense 0.9 m); sizes keep the density",
 )
 
 

@@ -7,7 +7,7 @@ same in this process, in a pool worker or on a Ray node, a crashed worker costs 
 experiment aggregates from the files: rerunning the command resumes it.
 
 * ``workers=1`` (default): in this process, one after the other.
-* ``workers=N``: a ``spawn`` process pool of N workers (``concurrent.futures``).
+* ``workers=N``: at most N jobs at once, each in its own ``spawn`` process.
 * ``ray_address``: Ray core tasks on the cluster at that address (``auto``, ``HOST:PORT``), or on a local
   instance started for the run (``local``). Ray is the optional extra ``lamarl[ray]``.
 
@@ -21,7 +21,6 @@ import importlib
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from typing import Any
@@ -95,19 +94,51 @@ def _guarded(thunk: Callable[[], Any]) -> tuple[bool, Any]:
         return False, f"{type(exc).__name__}: {exc}"
 
 
+def _child(fn: str, kwargs: dict, threads: int, conn) -> None:
+    """A pool worker: one job, its outcome sent back through ``conn``."""
+    conn.send(_guarded(lambda: call(fn, kwargs, threads)))
+    conn.close()
+
+
 def _on_pool(jobs: Sequence[Job], workers: int, threads: int, log) -> list[tuple[bool, Any]]:
+    """At most ``workers`` jobs at once, each in its own ``spawn`` process: a worker that dies (killed,
+    out of memory, a segfault) costs its own job only, and Ctrl-C stops every running job at once."""
+    ctx = get_context("spawn")
     outcomes: list[tuple[bool, Any] | None] = [None] * len(jobs)
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=get_context("spawn")) as pool:
-        pending = {}
-        for i, job in enumerate(jobs):
-            pending[pool.submit(call, job.fn, job.kwargs, threads)] = i
-            log(f"{job.name}: queued")
-        while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in finished:
-                i = pending.pop(future)
-                outcomes[i] = _guarded(future.result)  # a dead worker raises BrokenProcessPool here
+    queue = list(range(len(jobs)))
+    running: dict[int, tuple[Any, Any]] = {}  # job index -> (process, receiving end)
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                i = queue.pop(0)
+                receive, send = ctx.Pipe(duplex=False)
+                process = ctx.Process(target=_child, args=(jobs[i].fn, jobs[i].kwargs, threads, send), daemon=True)
+                process.start()
+                send.close()
+                running[i] = (process, receive)
+                log(f"{jobs[i].name}: started (pid {process.pid})")
+            for i, (process, receive) in list(running.items()):
+                if receive.poll(0.2):
+                    try:
+                        outcomes[i] = receive.recv()
+                    except EOFError:
+                        outcomes[i] = None
+                    process.join()
+                elif not process.is_alive():
+                    process.join()
+                    outcomes[i] = (False, f"the worker died (exit code {process.exitcode})")
+                else:
+                    continue
+                if outcomes[i] is None:
+                    outcomes[i] = (False, f"the worker died (exit code {process.exitcode})")
+                receive.close()
+                del running[i]
                 log(f"{jobs[i].name}: {'done' if outcomes[i][0] else 'failed: ' + str(outcomes[i][1])}")
+    finally:
+        for process, receive in running.values():  # Ctrl-C or an error here: stop what still runs
+            process.terminate()
+            process.join(5)
+            receive.close()
     return outcomes  # type: ignore[return-value]
 
 

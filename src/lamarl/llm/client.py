@@ -193,6 +193,7 @@ class ChatReply:
     abandoned_requests: int = 0  # failed attempts before this reply
     abandoned_tokens: int = 0
     abandoned_s: float = 0.0
+    key: str | None = None  # the cache key it was recorded under (set by the recorder)
 
     @property
     def total_tokens(self) -> int:
@@ -247,6 +248,8 @@ def _retry_after(exc) -> float | None:
     return None
 
 
+#: the fields of a ``/models`` entry that identify the weights served (OpenAI, vLLM, llama.cpp, Ollama)
+_IDENTITY_FIELDS = ("id", "owned_by", "root", "parent", "max_model_len", "meta")
 #: words of the servers' "prompt too long" errors (OpenAI, vLLM, llama.cpp, Ollama, LM Studio)
 _CONTEXT_WORDS = ("context length", "context size", "context window", "maximum context", "n_ctx", "too many tokens")
 #: a reply may run this many chunks past its token budget before the client closes it (servers that count
@@ -327,8 +330,8 @@ class OpenAICompatibleClient:
         if isinstance(entry, dict) and isinstance(entry.get("data"), list):
             models = [m for m in entry["data"] if isinstance(m, dict)]
             match = [m for m in models if m.get("id") == self.model] or (models if len(models) == 1 else [])
-            if match:
-                reported = {k: v for k, v in match[0].items() if k not in ("created", "object")}
+            if match:  # what names the weights; not vLLM's per-request permission ids or the time
+                reported = {k: v for k, v in match[0].items() if k in _IDENTITY_FIELDS}
         props = self._get_json(re.sub(r"/v1$", "", self.base_url) + "/props")
         if isinstance(props, dict) and reported is not None:
             path = props.get("model_path")
@@ -350,7 +353,7 @@ class OpenAICompatibleClient:
         try:
             with urllib.request.urlopen(request, timeout=min(5.0, self.timeout_s)) as response:  # noqa: S310
                 return json.loads(response.read(1 << 20) or b"null")
-        except (OSError, ValueError):
+        except Exception:  # OSError, ValueError, http.client.HTTPException: the server says nothing usable
             return None
 
     # ------------------------------------------------------------------ a request
@@ -387,6 +390,10 @@ class OpenAICompatibleClient:
             except _Failure as exc:
                 failure = exc
                 abandoned.add(Abandoned(1, counter[0], time.perf_counter() - t0))
+            except LLMError as exc:  # refused outright (key, request, context): earlier attempts still cost
+                abandoned.add(Abandoned(1, counter[0], time.perf_counter() - t0))
+                exc.abandoned = abandoned
+                raise
             else:
                 reply.attempts = attempt + 1
                 reply.latency_s = time.perf_counter() - start
@@ -446,15 +453,28 @@ class OpenAICompatibleClient:
             raise _Failure(exc, retry=True) from None
         except (oa.APIResponseValidationError, ValueError) as exc:  # ValueError: a body that is not JSON
             raise _Failure(exc, retry=True) from None
+        except oa.APIError as exc:  # an error event inside the stream (llama.cpp, vLLM send them mid-reply)
+            raise _Failure(
+                LLMServerError(f"{self.base_url} sent an error mid-reply: {_api_message(exc)}"), True
+            ) from None
         except self._transport_errors as exc:  # raised while iterating a stream (the SDK wraps only the start)
-            timeout_error = "timeout" in type(exc).__name__.lower()
-            raise _Failure(_Silence() if timeout_error else exc, retry=True) from None
+            if "timeout" in type(exc).__name__.lower():
+                raise _Failure(_Silence(), retry=True) from None
+            dropped = LLMServerError(f"{self.base_url} dropped the connection mid-reply ({type(exc).__name__}: {exc})")
+            raise _Failure(dropped, retry=True) from None
 
     def _read_stream(self, stream, request: ChatRequest, deadline, counter: list) -> ChatReply:
         parts: list[str] = []
         finish = model = fingerprint = usage = None
         t0 = time.perf_counter()
         budget = request.max_tokens
+        # the time limit holds even when nothing arrives to check it against (keep-alive comments, a trickle):
+        # a watchdog closes the stream at the deadline and the blocked read fails
+        watchdog = None
+        if deadline is not None:
+            watchdog = threading.Timer(max(0.0, deadline - t0), stream.close)
+            watchdog.daemon = True
+            watchdog.start()
         try:
             for chunk in stream:
                 model = getattr(chunk, "model", None) or model
@@ -475,8 +495,16 @@ class OpenAICompatibleClient:
                     break
                 if deadline is not None and time.perf_counter() > deadline:
                     raise _Stop(f"the request's time limit ran out after {counter[0]} streamed chunks")
+        except Exception:
+            if deadline is not None and time.perf_counter() >= deadline - 0.01:  # the watchdog closed it
+                raise _Stop(f"the request's time limit ran out after {counter[0]} streamed chunks") from None
+            raise
         finally:
+            if watchdog is not None:
+                watchdog.cancel()
             stream.close()
+        if deadline is not None and time.perf_counter() >= deadline and finish is None:  # closed by the watchdog
+            raise _Stop(f"the request's time limit ran out after {counter[0]} streamed chunks")
         if not parts and finish is None and usage is None:
             raise _Failure(
                 LLMServerError(f"{self.base_url} sent an unusable reply: the stream ended without content"), retry=True

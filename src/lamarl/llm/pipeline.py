@@ -299,7 +299,7 @@ class FunctionGenerator:
         self._event(
             "reply",
             tag=tag,
-            key=request.key(),
+            key=reply.key or request.key(),
             cached=reply.cached,
             finish_reason=reply.finish_reason,
             latency_s=round(reply.latency_s, 3),

@@ -189,25 +189,33 @@ class RecordingClient:
         self.log_path = Path(log_path)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.base_url = getattr(inner, "base_url", None)
-        self.server = self._identify()
+        self._flag_context = max_context
+        # (identity, context) pairs a request may have been recorded under: when live, this server's
+        # only; when replaying, every identity recorded for the model (newest first), then none (a
+        # recording made before identities were kept)
+        self._candidates = self._identities()
+        self.server = self._candidates[0][0]
         self.base_url = self.base_url or self.server.get("base_url")
-        self.max_context = max_context or self.server.get("context")
-        self._server_key = _server_key(self.server)
+        self.max_context = self._candidates[0][1]
 
-    def _identify(self) -> dict:
-        """The server's identity: asked of the server when live (and recorded beside the cache), read from
-        the record when replaying. ``{}`` when unknown (a scripted client, or a recording made before)."""
+    def _identities(self) -> list[tuple[dict, int | None]]:
         servers = self.cache.directory / "servers.json" if self.cache is not None else None
-        recorded = json.loads(servers.read_text(encoding="utf-8")) if servers and servers.is_file() else {}
-        if self.mode == "replay" or not hasattr(self.inner, "describe_server"):
-            return recorded.get(self.model, {}) if self.mode == "replay" else {}
+        recorded: dict = json.loads(servers.read_text(encoding="utf-8")) if servers and servers.is_file() else {}
+        known = recorded.get(self.model, [])
+        known = [known] if isinstance(known, dict) else list(known)  # one identity per alias before 0.3
+        context = lambda identity: self._flag_context or identity.get("max_context") or identity.get("context")
+        if self.mode == "replay":
+            return [(i, context(i)) for i in reversed(known)] + [({}, self._flag_context)]
+        if not hasattr(self.inner, "describe_server"):
+            return [({}, self._flag_context)]
         identity = self.inner.describe_server()
-        if servers is not None and recorded.get(self.model) != identity:
+        identity["max_context"] = self._flag_context or identity.get("context")  # what requests are fitted to
+        if servers is not None and identity not in known:  # kept beside the others: a shared cache serves all
             servers.parent.mkdir(parents=True, exist_ok=True)
-            tmp = servers.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_text(json.dumps({**recorded, self.model: identity}, indent=2) + "\n", encoding="utf-8")
+            tmp = servers.with_suffix(f".{os.getpid()}.{threading.get_ident()}.tmp")
+            tmp.write_text(json.dumps({**recorded, self.model: [*known, identity]}, indent=2) + "\n", encoding="utf-8")
             os.replace(tmp, servers)
-        return identity
+        return [(identity, identity["max_context"])]
 
     def _log(self, event: str, request: ChatRequest, key: str, **extra) -> None:
         record = {
@@ -225,40 +233,52 @@ class RecordingClient:
         }
         append_jsonl(self.log_path, record)
 
-    def fit(self, request: ChatRequest) -> ChatRequest:
+    def fit(self, request: ChatRequest, context: int | None = ...) -> ChatRequest:
         """The request with its completion budget shrunk to the context left, or :class:`LLMContextError`
         when the prompt leaves less than :data:`MIN_COMPLETION` tokens (nothing is sent)."""
-        if not self.max_context:
+        context = self.max_context if context is ... else context
+        if not context:
             return request
         prompt = estimate_tokens(request.messages)
-        room = self.max_context - prompt
-        wanted = request.max_tokens if request.max_tokens is not None else room
-        if room < min(MIN_COMPLETION, wanted):
+        room = context - prompt
+        if room < (MIN_COMPLETION if request.max_tokens is None else min(MIN_COMPLETION, request.max_tokens)):
             raise LLMContextError(
-                f"the {request.tag or 'LLM'} request was not sent: its prompt is about {prompt:,} tokens, which "
-                f"leaves {max(room, 0):,} of the model's {self.max_context:,}-token context for the reply "
-                f"(at least {MIN_COMPLETION} needed; --max-context sets the context)"
+                f"the request was not sent: its prompt is about {prompt:,} tokens, which leaves {max(room, 0):,} "
+                f"of the model's {context:,}-token context for the reply (at least {MIN_COMPLETION} needed; "
+                "--max-context sets the context)"
             )
         if request.max_tokens is None or request.max_tokens > room:
             return replace(request, max_tokens=room)
         return request
 
     def complete(self, request: ChatRequest) -> ChatReply:
-        request = replace(self.fit(request), server=self._server_key)
-        key = request.key()
         if self.cache is not None and self.mode != "refresh":
-            hit = self.cache.get(key)
-            if hit is not None:
-                hit.cached = True
-                self.budget.charge(hit)
-                self._log("cache_hit", request, key, reply=hit.text, usage=_usage(hit))
-                return hit
+            first_miss = None
+            for identity, context in self._candidates:
+                try:
+                    fitted = replace(self.fit(request, context), server=_server_key(identity))
+                except LLMContextError:
+                    if self.mode == "replay" and identity is not self._candidates[-1][0]:
+                        continue  # that recording could not have sent it either; try the next
+                    raise
+                key = fitted.key()
+                first_miss = first_miss or (fitted, key)
+                hit = self.cache.get(key)
+                if hit is not None:
+                    hit.cached, hit.key = True, key
+                    self.budget.charge(hit)
+                    self._log("cache_hit", fitted, key, reply=hit.text, usage=_usage(hit))
+                    return hit
             if self.mode == "replay":
-                self._log("replay_miss", request, key)
+                fitted, key = first_miss
+                self._log("replay_miss", fitted, key)
                 raise ReplayMiss(
                     f"no recorded reply for the {request.tag or 'LLM'} request {key[:12]} "
                     f"(model {request.model!r}) in {self.cache.directory}"
                 )
+        identity, context = self._candidates[0]
+        request = replace(self.fit(request, context), server=_server_key(identity))
+        key = request.key()
         t0 = time.perf_counter()
         try:
             self.budget.acquire()
@@ -275,6 +295,7 @@ class RecordingClient:
                 latency_s=round(time.perf_counter() - t0, 4),
             )
             raise
+        reply.key = key
         self.budget.charge(reply)
         if self.cache is not None:
             self.cache.put(key, request, reply)
@@ -306,7 +327,8 @@ def estimate_tokens(messages) -> int:
 
 
 def _server_key(server: dict) -> str:
-    """What of the identity is part of the cache key: the address and what the server reports."""
+    """What of the identity is part of the cache key: the address and what the server reports (not the
+    context, which only shapes the request through its budget)."""
     if not server:
         return ""
     return sha256_text(canonical_json({"base_url": server.get("base_url"), "reported": server.get("reported")}))

@@ -65,11 +65,14 @@ InitMode = Literal["mixed", "arena", "cluster"]
 #: the default swarm, whose density every other swarm keeps unless sizes are given: 30 robots at
 #: r_avoid 0.1 m on 1.6 m^2 shapes (cells of 0.056 m, walls at +-2.4 m, bodies of 0.035 m)
 REFERENCE_ROBOTS, REFERENCE_R_AVOID, REFERENCE_AREA = 30, 0.1, 1.6
-#: named settings: the paper's simulation and its real robots (Section IV-D: 8 robots, r_avoid 0.5 m,
-#: r_sense 0.9 m, everything else as in simulation); sizes follow from the density rule
+#: named settings: the paper's simulation and its real robots. The paper's real robots (Section V: 8 robots,
+#: "r_avoid = 0.5 m and r_sense = 0.9 m", everything else as in simulation) changed the authors' code's
+#: parameters, where r_avoid is a collision *distance* (0.26 m in their simulation, docs/authors_code.md);
+#: in lamarl's radius convention that is r_avoid = 0.25 m. Read as a radius, 0.5 m would put the collision
+#: distance (1 m) beyond the sensing radius, and no local policy could avoid it. Sizes follow the density rule.
 SETTINGS: dict[str, dict] = {
     "simulation": {"n_robots": 30, "r_avoid": 0.1, "r_sense": 0.4},
-    "real-robots": {"n_robots": 8, "r_avoid": 0.5, "r_sense": 0.9},
+    "real-robots": {"n_robots": 8, "r_avoid": 0.25, "r_sense": 0.9},
 }
 
 
@@ -122,7 +125,8 @@ class AssemblyConfig(BaseModel):
     def _scale_with_swarm(self) -> AssemblyConfig:
         """Fill the unset sizes from the density rule (see the class docstring); a no-op at the defaults."""
         robot = self.r_avoid / REFERENCE_R_AVOID
-        length = math.sqrt(self.n_robots / REFERENCE_ROBOTS) * robot
+        # below 3 robots a letter at the default density is too thin for a single full cell: keep 3's size
+        length = math.sqrt(max(self.n_robots, 3) / REFERENCE_ROBOTS) * robot
         fill = {}
         if self.area is None:
             fill["area"] = REFERENCE_AREA * length**2
@@ -148,6 +152,8 @@ class AssemblyConfig(BaseModel):
         data = self.model_dump()
         for size in ("area", "cell_size", "offset_range"):
             data.pop(size)
+        if self.function_r_avoid is not None:  # a safety margin keeps its ratio to r_avoid
+            data["function_r_avoid"] = self.function_r_avoid * changes.get("r_avoid", self.r_avoid) / self.r_avoid
         data["physics"] = {k: v for k, v in data["physics"].items() if k not in ("arena_half", "body_radius")}
         return AssemblyConfig.model_validate({**data, **changes})
 
