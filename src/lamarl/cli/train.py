@@ -142,7 +142,9 @@ def train(
     ),
     robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size n_robot (default 30)"),
     setting: str | None = typer.Option(
-        None, "--setting", help="simulation | real-robots (the paper's 8 robots: collision distance 0.5 m, r_sense 0.9 m)"
+        None,
+        "--setting",
+        help="simulation | real-robots (the paper's 8 robots: collision distance 0.5 m, r_sense 0.9 m)",
     ),
     config: Path | None = typer.Option(
         None,
