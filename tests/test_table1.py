@@ -110,17 +110,14 @@ def test_a_process_pool_gives_the_inline_table(tmp_path):
 def test_a_failed_run_is_reported_and_the_others_are_kept(tmp_path):
     from lamarl.experiments.jobs import ExperimentError, Job, run_jobs
 
-    jobs = [
-        Job("fine", "lamarl.experiments.table1:t_half_width", {"values": [1.0, 2.0]}),
-        Job("broken", "lamarl.experiments.table1:t_half_width", {"values": "not numbers"}),
-    ]
-    with pytest.raises(ExperimentError, match="1 of 2 runs failed.*broken"):
-        run_jobs(jobs, workers=2)
-    assert run_jobs(jobs[:1], workers=2)[0] == pytest.approx(6.353, abs=1e-3)
-    # a worker that dies outright costs its own job, not the others'
-    dying = [*jobs[:1], Job("dies", "os:_exit", {"status": 3}), *jobs[:1]]
-    with pytest.raises(ExperimentError, match=r"1 of 3 runs failed \(dies: the worker died \(exit code 3\)\)"):
-        run_jobs(dying, workers=2)
+    fine = Job("fine", "lamarl.experiments.table1:t_half_width", {"values": [1.0, 2.0]})
+    broken = Job("broken", "lamarl.experiments.table1:t_half_width", {"values": "not numbers"})
+    dies = Job("dies", "os:_exit", {"status": 3})  # a worker that dies outright costs its own job only
+    assert run_jobs([fine], workers=1)[0] == pytest.approx(6.353, abs=1e-3)
+    with pytest.raises(
+        ExperimentError, match=r"2 of 4 runs failed \(broken: .*; dies: the worker died \(exit code 3\)\)"
+    ):
+        run_jobs([fine, broken, dies, fine], workers=2)
 
 
 @pytest.mark.slow
