@@ -35,8 +35,10 @@ from lamarl.tables import markdown
 
 #: the two arms: with the prior (LAMARL) and without it (the same MADDPG, alpha = 0)
 ARMS = ("lamarl", "no-prior")
-#: the paper's sample efficiency for R and on average over the letters (Section IV, Fig. 6)
-PAPER_SE = {"R": 1360 / 720, "average": 2.859}
+#: the paper's sample efficiency for R and on average over the 26 letters (Fig. 6: SE is the ratio of the
+#: convergence episodes, "for R, SE = 1360 / 720 = 188.9 %"; the text's "average increase of 185.9 %" is that
+#: ratio averaged)
+PAPER_SE = {"R": 1360 / 720, "average": 1.859}
 
 
 class PriorAblationConfig(BaseModel):
@@ -237,7 +239,10 @@ def to_markdown(doc: dict) -> str:
         f"Convergence rule: the trailing {cfg['window']}-evaluation average of M2 stays within "
         f"{100 * cfg['tolerance']:.0f} % of the final value for at least {cfg['hold']} evaluations, to the end. "
         "SE = convergence episode without the prior / with it; '>=' when the run without the prior never converged "
-        "(the budget is then used as its episode).",
+        "(the budget is then used as its episode). With a window of "
+        f"{cfg['window']} evaluations every {cfg['eval_every']} episodes, no curve converges before evaluation "
+        f"number {cfg['window']}: a run with the prior that converges there may have converged earlier, so its SE "
+        "is then a lower bound.",
         "",
         f"**Average SE over {doc['shapes_with_se']} shapes: "
         + ("n/a" if average is None else f"{100 * average:.1f} %")

@@ -83,7 +83,7 @@ def write_report(directories: list[Path], out: Path) -> Path:
     lines = [
         "# Results",
         "",
-        "Written by `lamarl experiment report " + " ".join(str(d) for _, d in entries) + f" -o {out}`.",
+        "Written by `lamarl experiment report " + " ".join(str(d) for d in directories) + f" -o {out}`.",
         "Each section gives the commands that produced it and the machine it ran on.",
         "",
     ]
