@@ -18,4 +18,10 @@ lamarl experiment compare --methods meanshift,shipped,shipped-mdr,shipped-airl -
   --threads 2 -o /tmp/lamarl-fig5 --fig5 docs/table_i/fig5.png --figure-shapes L,A,M,A,R,L --json > /dev/null
 lamarl eval shipped --protocol sequential --shapes R,L,plus,B,O,T --png docs/lamarl_trajectories.png > /dev/null
 lamarl eval --controller meanshift --protocol sequential --shapes R,L,plus,B,O,T --png docs/demo_trajectories.png > /dev/null
+for protocol in sequential per-shape; do
+  lamarl eval shipped-real-robots --shapes A..Z,plus --protocol "$protocol" --steps 300 --seed 0 --json \
+    > "docs/real_robots/lamarl_$protocol.json"
+  lamarl eval --controller meanshift --setting real-robots --shapes A..Z,plus --protocol "$protocol" --steps 300 \
+    --seed 0 --json > "docs/real_robots/meanshift_$protocol.json"
+done
 echo "wrote docs/table_i/{per-shape,sequential,unseen-per-shape,unseen-sequential}/table.md and the figures"
