@@ -102,7 +102,7 @@ def _header(path: Path) -> tuple[str, str, str]:
 
 def test_corpus_is_large_and_covers_every_expected_type():
     assert len(HOSTILE_FILES) >= 20
-    assert {_header(p)[0] for p in HOSTILE_FILES} == set(ERROR_TYPES)
+    assert {_header(p)[0].split("|")[0] for p in HOSTILE_FILES} == set(ERROR_TYPES)  # each type first somewhere
 
 
 @pytest.mark.parametrize("path", HOSTILE_FILES, ids=[p.stem for p in HOSTILE_FILES])
