@@ -102,16 +102,9 @@ def run_prior_ablation(
     """Train both arms per seed as independent jobs (:mod:`lamarl.experiments.jobs`; finished runs are
     kept), then compute SE and write the table and Fig. 6."""
     from lamarl.experiments.jobs import Job, run_jobs
+    from lamarl.experiments.report import open_experiment
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    saved = out / "config.json"
-    if saved.is_file() and json.loads(saved.read_text()) != json.loads(cfg.model_dump_json()):
-        raise ConfigError(f"{out} holds a prior ablation with other settings; use another -o")
-    saved.write_text(cfg.model_dump_json(indent=2))
-    from lamarl.experiments.report import record_invocation
-
-    record_invocation(out)
+    out = open_experiment(out, cfg, "prior ablation")
     runs = {(arm, seed): out / "runs" / f"{arm}__seed{seed}" for seed in cfg.seeds for arm in ARMS}
     jobs = [
         Job(

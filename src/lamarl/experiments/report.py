@@ -41,6 +41,20 @@ def record_invocation(directory: Path) -> None:
     )
 
 
+def open_experiment(out: Path, config, what: str) -> Path:
+    """The experiment directory ``out`` for the pydantic ``config``: created, or resumed when it holds the
+    same settings (other settings are refused: a rerun must not mix two experiments); the invocation is
+    recorded (:func:`record_invocation`)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "config.json"
+    if saved.is_file() and json.loads(saved.read_text()) != json.loads(config.model_dump_json()):
+        raise ConfigError(f"{out} holds a {what} with other settings; use another -o")
+    saved.write_text(config.model_dump_json(indent=2))
+    record_invocation(out)
+    return out
+
+
 def kind_of(directory: Path) -> str:
     """``table1``, ``prior-ablation``, ``prompt-ablation`` or ``compare``, read from the directory's files."""
     directory = Path(directory)

@@ -118,17 +118,10 @@ def run_table1(
     """Collect, train, evaluate (each phase a set of independent jobs: :mod:`lamarl.experiments.jobs`)
     and aggregate from the files; returns the ``table.json`` document."""
     from lamarl.experiments.jobs import Job, run_jobs
+    from lamarl.experiments.report import open_experiment
 
     cfg.check()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    saved = out / "config.json"
-    if saved.is_file() and json.loads(saved.read_text()) != json.loads(cfg.model_dump_json()):
-        raise ConfigError(f"{out} holds a Table I run with other settings; use another -o")
-    saved.write_text(cfg.model_dump_json(indent=2))
-    from lamarl.experiments.report import record_invocation
-
-    record_invocation(out)
+    out = open_experiment(out, cfg, "Table I run")
     (out / "eval").mkdir(exist_ok=True)
     config = json.loads(cfg.model_dump_json())
     todo = [s for s in cfg.seeds if not (out / "eval" / f"seed{s}.json").is_file()]
