@@ -169,16 +169,20 @@ class ScriptedServer:
                 except (BrokenPipeError, ConnectionResetError):  # the client gave up (timeout test)
                     pass
 
+            def _open_events(self) -> None:
+                """Headers of a server-sent-event reply that ends when the connection closes."""
+                self.send_response(200)
+                self.send_header("content-type", "text/event-stream")
+                self.send_header("connection", "close")
+                self.end_headers()
+                self.close_connection = True
+
             def _stream(
                 self, model: str, words: list[str] | None, finish: str, body: dict, delay_s: float = 0.0
             ) -> None:
                 """Server-sent events; ``words`` None: endless, until the client leaves."""
                 try:
-                    self.send_response(200)
-                    self.send_header("content-type", "text/event-stream")
-                    self.send_header("connection", "close")
-                    self.end_headers()
-                    self.close_connection = True
+                    self._open_events()
                     t0, sent = time.monotonic(), 0
                     while words is None or sent < len(words):
                         word = "tok " if words is None else words[sent] + (" " if sent + 1 < len(words) else "")
@@ -199,11 +203,7 @@ class ScriptedServer:
 
             def _pings(self, seconds: float) -> None:
                 try:
-                    self.send_response(200)
-                    self.send_header("content-type", "text/event-stream")
-                    self.send_header("connection", "close")
-                    self.end_headers()
-                    self.close_connection = True
+                    self._open_events()
                     end = time.monotonic() + seconds
                     while time.monotonic() < end:
                         self.wfile.write(b": ping\n\n")
