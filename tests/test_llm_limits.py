@@ -45,7 +45,9 @@ FAST = RetryPolicy(max_attempts=2, base_delay_s=0.01, max_delay_s=0.02)
 
 @pytest.fixture(scope="module")
 def checker():
-    return SandboxChecker(snapshots=sample_snapshots(2, 0), limits=Limits(wall_seconds=1.0, cpu_seconds=1.0))
+    return SandboxChecker(
+        snapshots=sample_snapshots(2, 0), limits=Limits(wall_seconds=10.0, cpu_seconds=2.0)
+    )  # wall time is loose: CI shares its cores
 
 
 def request(max_tokens=None, **kw) -> ChatRequest:

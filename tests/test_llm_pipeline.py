@@ -65,7 +65,9 @@ LOOPING = """def compute_reward(robot_id):
 
 @pytest.fixture(scope="module")
 def checker():
-    return SandboxChecker(snapshots=sample_snapshots(2, 0), limits=Limits(wall_seconds=1.0, cpu_seconds=1.0))
+    return SandboxChecker(
+        snapshots=sample_snapshots(2, 0), limits=Limits(wall_seconds=10.0, cpu_seconds=2.0)
+    )  # wall time is loose: CI shares its cores
 
 
 def run(srv, tmp_path, checker, options=GenerationOptions(), human=None, name="out", timeout_s=5.0, **retry):

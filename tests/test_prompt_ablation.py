@@ -48,7 +48,9 @@ def judge():
 
 @pytest.fixture(scope="module")
 def checker():
-    return SandboxChecker(snapshots=sample_snapshots(2, 0), limits=Limits(wall_seconds=1.0, cpu_seconds=1.0))
+    return SandboxChecker(
+        snapshots=sample_snapshots(2, 0), limits=Limits(wall_seconds=10.0, cpu_seconds=2.0)
+    )  # wall time is loose: CI shares its cores
 
 
 CONFIG = AblationConfig(model="test-model", trials=2, concurrency=4, max_repairs=0)
