@@ -5,7 +5,9 @@ Measures robot-steps per second (n_envs * n_robots * steps / wall time) for
 * (a) physics only: :func:`lamarl.sim.physics.integrate` (contacts, walls, semi-implicit Euler);
 * (b) the full task step: :meth:`lamarl.tasks.assembly.AssemblyTask.step` (physics, perception,
   observation building; 26 letters, paper layout, 190-dim observations);
-* (c) Mean-shift in closed loop at N = 30: controller + task step.
+* (c) Mean-shift in closed loop at N = 30: controller + task step;
+* (d) grid against dense cell sensing (:mod:`lamarl.tasks.sensing`), ``task.step`` in the same run, and
+  the scaling of Mean-shift's closed loop with N in one env: cost per robot-step from N = 30 to 1000.
 
 Actions are uniform random in [-1, 1]^2, drawn inside the timed loop (cheap next to the step). Each
 number is the median over several repeats after one warm-up step; one torch thread. Combinations whose
@@ -91,15 +93,15 @@ def bench_physics(E: int, N: int, device: torch.device, gen: torch.Generator, **
         return time_steps(step, device, **kw)[0]
 
 
-def make_task(E: int, N: int, device: torch.device) -> AssemblyTask:
-    cfg = AssemblyConfig(n_robots=N, max_steps=None)
-    task = AssemblyTask(cfg, n_envs=E, device=device)
+def make_task(E: int, N: int, device: torch.device, sensing: str = "grid", layout: str = "paper") -> AssemblyTask:
+    cfg = AssemblyConfig(n_robots=N, max_steps=None, obs_layout=layout)
+    task = AssemblyTask(cfg, n_envs=E, device=device, sensing=sensing)
     task.reset(seed=0)
     return task
 
 
-def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, **kw) -> float:
-    task = make_task(E, N, device)
+def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, sensing="grid", layout="paper", **kw):
+    task = make_task(E, N, device, sensing, layout)
 
     def step():
         action = torch.rand(E, N, 2, generator=gen, device=device) * 2 - 1
@@ -109,14 +111,17 @@ def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, **kw)
         return time_steps(step, device, **kw)[0]
 
 
-def bench_meanshift(E: int, N: int, device: torch.device, **kw) -> float:
-    task = make_task(E, N, device)
+def bench_meanshift(E: int, N: int, device: torch.device, sensing: str = "grid", settle: int = 0, **kw) -> float:
+    """Seconds per closed-loop step; ``settle`` steps first, so that the swarm has entered the shape."""
+    task = make_task(E, N, device, sensing)
     ctrl = MeanShiftController()
 
     def step():
         task.step(ctrl(task))
 
     with torch.no_grad():
+        for _ in range(settle):
+            step()
         return time_steps(step, device, **kw)[0]
 
 
@@ -235,6 +240,28 @@ def main(argv: list[str] | None = None) -> None:
         s = bench_meanshift(E, 30, device, **kw)
         results[("meanshift", 30, E)] = s
         print(f"| Mean-shift + task.step | 30 | {E} | {fmt_rate(s, E, 30)} | {s * 1e3:.2f} |", flush=True)
+
+    print(
+        "\n| sensing (task.step, random actions) | layout | N | n_envs | dense ms/step | grid ms/step | grid speed-up |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for layout in ("official", "paper"):
+        for N, E in ((30, 1), (30, 1024), (300, 1), (1000, 1)):
+            if task_bytes(E, N) / 1e9 > args.max_gb:
+                continue
+            dense = bench_task(E, N, device, gen, sensing="dense", layout=layout, **kw)
+            grid = bench_task(E, N, device, gen, sensing="grid", layout=layout, **kw)
+            print(
+                f"| | {layout} | {N} | {E} | {dense * 1e3:.2f} | {grid * 1e3:.2f} | {dense / grid:.2f}x |", flush=True
+            )
+
+    print("\n| Mean-shift closed loop, one env, after 100 steps | N | steps/s | us per robot-step | vs N = 30 |")
+    print("|---|---:|---:|---:|---:|")
+    base = None
+    for N in (30, 100, 300, 1000):
+        s = bench_meanshift(1, N, device, settle=100, **kw)
+        base = base or s / 30
+        print(f"| | {N} | {1 / s:,.1f} | {s / N * 1e6:.1f} | {s / N / base:.2f}x |", flush=True)
 
     ref = bench_reference(repeats, steps=20 if args.quick else 100)
     print(

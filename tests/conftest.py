@@ -50,9 +50,7 @@ def make_task(
         cells = t32(cells)
         if cells.ndim == 2:
             cells = cells.unsqueeze(0).expand(E, -1, -1)
-        task.cells = cells.clone()
-        task.cell_valid = torch.ones(cells.shape[:2], dtype=torch.bool)
-        task.l_cell = torch.full((E,), float(l_cell))
+        task.set_cells(cells, l_cell)
     task.perception = task.perceive()
     return task
 

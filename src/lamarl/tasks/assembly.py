@@ -57,6 +57,7 @@ from lamarl.errors import ConfigError
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
+from lamarl.tasks.sensing import CellLattice, random_keys, sense_dense, sense_grid, to_world
 
 ObsLayout = Literal["paper", "official"]
 InitMode = Literal["mixed", "arena", "cluster"]
@@ -187,6 +188,9 @@ class AssemblyTask:
     """Batched shape assembly, a :class:`~lamarl.tasks.base.Task`: ``reset(seed=..., env_index=...)``, ``step(action)``.
 
     One ``torch.Generator`` (on the task's device) drives every random draw; ``reset(seed=s)`` reseeds it.
+    ``sensing`` picks how cells are sensed (:mod:`lamarl.tasks.sensing`): ``"grid"``, a window of the shape's
+    lattice around each robot, or ``"dense"``, every robot against every cell. Both give the same
+    numbers; dense serves cells set by :meth:`set_cells` and ``r_avoid > r_sense``.
     """
 
     def __init__(
@@ -195,6 +199,7 @@ class AssemblyTask:
         n_envs: int = 1,
         device: str | torch.device = "cpu",
         reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
+        sensing: Literal["grid", "dense"] = "grid",
     ) -> None:
         self.config = config or AssemblyConfig()
         if n_envs < 1:
@@ -226,6 +231,13 @@ class AssemblyTask:
         self._bank_offset = torch.tensor(
             [max(0.0, min(cfg.offset_range, half - r.radius - 0.05)) for r in self.regions], device=self.device
         )
+        if sensing not in ("grid", "dense"):
+            raise ConfigError(f"sensing must be 'grid' or 'dense', got {sensing!r}")
+        self.lattice = (
+            CellLattice(self.regions, cfg.r_sense, cfg.r_avoid, self.device)
+            if sensing == "grid" and cfg.r_avoid <= cfg.r_sense
+            else None
+        )
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
         E, N = n_envs, cfg.n_robots
@@ -239,6 +251,8 @@ class AssemblyTask:
         self.cells = torch.zeros(E, c_max, 2, **f32)
         self.cell_valid = torch.zeros(E, c_max, dtype=torch.bool, device=self.device)
         self.l_cell = torch.zeros(E, **f32)
+        if self.lattice is not None:  # world positions of every lattice point, for grid sensing
+            self.grid_world = torch.zeros(E, self.lattice.height * self.lattice.width, 2, **f32)
         self.perception: Perception | None = None
         self.metadata = {"name": "assembly", "obs_layout": cfg.obs_layout, "dt": cfg.physics.dt}
 
@@ -302,12 +316,30 @@ class AssemblyTask:
         self.rotation[idx] = rot
         self.offset[idx] = off
         c, si = torch.cos(rot), torch.sin(rot)
-        local = self._bank_cells[s]  # [n, C, 2]
-        x, y = local[..., 0], local[..., 1]
-        world = torch.stack([c[:, None] * x - si[:, None] * y, si[:, None] * x + c[:, None] * y], -1)
-        self.cells[idx] = world + off[:, None, :]
-        self.cell_valid[idx] = self._bank_mask[s]
+        c_max = self._bank_cells.shape[1]
+        if self.cells.shape[1] < c_max:  # set_cells left fewer cell slots than the shapes need
+            grow = c_max - self.cells.shape[1]
+            self.cells = torch.cat([self.cells, self.cells.new_zeros(self.n_envs, grow, 2)], 1)
+            self.cell_valid = torch.cat([self.cell_valid, self.cell_valid.new_zeros(self.n_envs, grow)], 1)
+        self.cells[idx, :c_max] = to_world(self._bank_cells[s], c, si, off)
+        self.cell_valid[idx] = False
+        self.cell_valid[idx, :c_max] = self._bank_mask[s]
         self.l_cell[idx] = self._bank_l_cell[s]
+        if self.lattice is not None:
+            self.grid_world[idx] = self.lattice.world(s, c, si, off)
+
+    def set_cells(self, cells: torch.Tensor, l_cell: float | torch.Tensor, cell_valid: torch.Tensor | None = None):
+        """Make any cells ``[n_envs, C, 2]`` (world frame, m) the target, with cell side ``l_cell``, and
+        perceive them. They need not be a lattice: the task senses them densely from now on (a reset
+        places the configured shapes again)."""
+        cells = torch.as_tensor(cells, dtype=torch.float32, device=self.device)
+        if cells.ndim != 3 or cells.shape[0] != self.n_envs or cells.shape[2] != 2:
+            raise ConfigError(f"cells must be [n_envs={self.n_envs}, C, 2], got {tuple(cells.shape)}")
+        valid = torch.ones(cells.shape[:2], dtype=torch.bool) if cell_valid is None else cell_valid
+        self.cells, self.cell_valid = cells.clone(), valid.to(device=self.device, dtype=torch.bool).clone()
+        self.l_cell = torch.as_tensor(l_cell, dtype=torch.float32, device=self.device).expand(self.n_envs).clone()
+        self.lattice = None
+        self.perception = self.perceive()
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, *, seed: int | None = None, env_index: EnvIndex = None) -> tuple[torch.Tensor, dict]:
@@ -420,33 +452,31 @@ class AssemblyTask:
         collide_pairs = pair < 2.0 * cfg.r_avoid
         collisions = collide_pairs.any(-1)
 
-        d_cell = torch.cdist(pos, self.cells)  # [E, N, C]
-        d_cell = d_cell.masked_fill(~self.cell_valid[:, None, :], math.inf)
-        near_cd, near_c = d_cell.min(-1)
-        target_cell = torch.gather(self.cells, 1, near_c.unsqueeze(-1).expand(E, N, 2))
-        in_region = near_cd < (math.sqrt(2.0) / 2.0) * self.l_cell[:, None]
-        occupied = (d_cell < cfg.r_avoid).any(1)  # [E, C]
-        sensed = d_cell < cfg.r_sense
-        free = sensed & ~occupied[:, None, :]
-        if cfg.obs_layout == "official":  # outside the shape the authors' observation lists occupied cells too
-            obs_ids, obs_mask = self._evenly_spaced(free | (sensed & ~in_region[:, :, None]), cfg.n_hc)
-            free_ids, free_mask = self._evenly_spaced(free, cfg.n_hc)
-            obs_pos, free_pos = self._cell_positions(obs_ids, obs_mask), self._cell_positions(free_ids, free_mask)
+        keys = random_keys(self.generator, E, self.cells.shape[1], self.device) if cfg.obs_layout == "paper" else None
+        sense = dict(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc, keys=keys)
+        if self.lattice is None:
+            cells = sense_dense(pos, self.cells, self.cell_valid, self.l_cell, **sense)
         else:
-            obs_ids, obs_mask = free_ids, free_mask = self._random_subset(free, cfg.n_hc)
-            obs_pos = free_pos = self._cell_positions(obs_ids, obs_mask)
+            cos, sin = torch.cos(self.rotation), torch.sin(self.rotation)
+            cells = sense_grid(
+                self.lattice, pos, self.grid_world, self.cells, self.cell_valid, self.l_cell,
+                self.shape_index, cos, sin, self.offset, **sense,
+            )  # fmt: skip
+        target_cell = torch.gather(self.cells, 1, cells.target_id.unsqueeze(-1).expand(E, N, 2))
+        obs_pos = self._cell_positions(cells.obs_ids, cells.obs_mask)
+        free_pos = obs_pos if cfg.obs_layout == "paper" else self._cell_positions(cells.free_ids, cells.free_mask)
         return Perception(
             neighbor_ids=neighbor_ids,
             neighbor_mask=nmask,
             pair_dist=pair,
             target_cell=target_cell,
-            in_region=in_region,
-            occupied=occupied,
-            obs_cell_ids=obs_ids,
-            obs_cell_mask=obs_mask,
+            in_region=cells.in_region,
+            occupied=cells.occupied,
+            obs_cell_ids=cells.obs_ids,
+            obs_cell_mask=cells.obs_mask,
             obs_cell_pos=obs_pos,
-            free_cell_ids=free_ids,
-            free_cell_mask=free_mask,
+            free_cell_ids=cells.free_ids,
+            free_cell_mask=cells.free_mask,
             free_cell_pos=free_pos,
             collisions=collisions,
             n_collision_pairs=torch.triu(collide_pairs, diagonal=1).sum((1, 2)),
@@ -454,43 +484,9 @@ class AssemblyTask:
 
     def _cell_positions(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``[E, N, M, 2]`` world positions of the cells ``ids`` ``[E, N, M]`` (0 where ``mask`` is False)."""
-        E, N, M = ids.shape
-        safe = ids.clamp_min(0)
-        return torch.gather(
-            self.cells.unsqueeze(1).expand(E, N, -1, 2), 2, safe.unsqueeze(-1).expand(E, N, M, 2)
-        ) * mask.unsqueeze(-1)
-
-    def _random_subset(self, valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Up to ``m`` valid cells per robot, a uniform random subset when more (one key per cell and step)."""
-        E, N, C = valid.shape
-        if m == 0:
-            return valid.new_zeros(E, N, 0, dtype=torch.long), valid.new_zeros(E, N, 0)
-        keys = torch.rand(E, 1, C, generator=self.generator, device=self.device)
-        score = torch.where(valid, keys, torch.full_like(keys, -1.0))
-        kk = min(m, C)
-        top, ids = torch.topk(score, kk, dim=-1)
-        mask = top >= 0
-        if kk < m:
-            ids = torch.cat([ids, ids.new_zeros(E, N, m - kk)], -1)
-            mask = torch.cat([mask, mask.new_zeros(E, N, m - kk)], -1)
-        return torch.where(mask, ids, torch.full_like(ids, -1)), mask
-
-    @staticmethod
-    def _evenly_spaced(valid: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The authors' pick: all valid cells in index order, or ranks round(k (n-1)/(m-1)) when n > m."""
-        E, N, C = valid.shape
-        if m == 0:
-            return valid.new_zeros(E, N, 0, dtype=torch.long), valid.new_zeros(E, N, 0)
-        count = valid.sum(-1, keepdim=True)  # [E, N, 1]
-        k = torch.arange(m, device=valid.device, dtype=torch.float32)
-        step = (count.float() - 1.0) / max(m - 1, 1)
-        ranks = torch.where(count > m, torch.round(k * step), k.expand(E, N, m))
-        mask = k.expand(E, N, m) < count
-        # int32 counts (exact below 2^31 cells) halve the memory traffic of the scan and the search
-        cum = valid.to(torch.int32).cumsum(-1, dtype=torch.int32)
-        ids = torch.searchsorted(cum, ranks.to(torch.int32) + 1).long()
-        ids = ids.clamp_max(C - 1)
-        return torch.where(mask, ids, torch.full_like(ids, -1)), mask
+        E, C = self.cells.shape[:2]
+        rows = ids.clamp_min(0) + (torch.arange(E, device=self.device) * C).view(E, 1, 1)
+        return self.cells.reshape(-1, 2)[rows] * mask.unsqueeze(-1)
 
     # ------------------------------------------------------------------ observation
     def observation(self) -> torch.Tensor:

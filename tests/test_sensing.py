@@ -1,0 +1,92 @@
+"""Grid sensing (a window of the shape's lattice per robot) equals dense sensing (every robot against every
+cell) exactly: every perception field and the observation, on random states of both layouts, with
+rotated and shifted shapes, robots far outside, partial resets and shape switches."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from lamarl.errors import ShapeError
+from lamarl.shapes import Region, get_shape
+from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
+from lamarl.tasks.sensing import CellLattice
+
+
+def twins(cfg: AssemblyConfig, n_envs: int, seed: int):
+    grid = AssemblyTask(cfg, n_envs=n_envs, sensing="grid")
+    dense = AssemblyTask(cfg, n_envs=n_envs, sensing="dense")
+    assert grid.lattice is not None and dense.lattice is None
+    return grid, dense, grid.reset(seed=seed)[0], dense.reset(seed=seed)[0]
+
+
+def assert_same(grid: AssemblyTask, dense: AssemblyTask, obs_g, obs_d, where: str):
+    for f in fields(grid.perception):
+        a, b = getattr(grid.perception, f.name), getattr(dense.perception, f.name)
+        assert torch.equal(a, b), f"{where}: perception.{f.name} differs"
+    assert torch.equal(obs_g, obs_d), f"{where}: observation differs"
+
+
+@pytest.mark.parametrize("layout", ["official", "paper"])
+def test_grid_equals_dense_along_random_rollouts(layout):
+    cfg = AssemblyConfig(obs_layout=layout, shapes=("R", "L", "T", "plus", "O"), switch_every=15, max_steps=None)
+    grid, dense, obs_g, obs_d = twins(cfg, n_envs=6, seed=3)
+    assert_same(grid, dense, obs_g, obs_d, "reset")
+    actions = torch.Generator().manual_seed(0)
+    inside_seen = outside_seen = 0
+    for t in range(60):
+        a = torch.rand(6, cfg.n_robots, 2, generator=actions) * 2 - 1
+        obs_g, obs_d = grid.step(a)[0], dense.step(a)[0]
+        assert_same(grid, dense, obs_g, obs_d, f"step {t}")
+        inside_seen += int(grid.perception.in_region.sum())
+        outside_seen += int((~grid.perception.in_region).sum())
+        if t % 20 == 7:  # partial resets draw new shapes, poses and robots in some envs
+            idx = torch.tensor([0, 4])
+            obs_g, obs_d = grid.reset(env_index=idx)[0], dense.reset(env_index=idx)[0]
+            assert_same(grid, dense, obs_g, obs_d, f"partial reset at {t}")
+    assert inside_seen > 0 and outside_seen > 0  # both branches of the nearest-cell search ran
+
+
+def test_grid_equals_dense_for_states_drawn_anywhere():
+    """Robots anywhere in the arena and packed on the shape (occupancy, crowded windows), several sizes."""
+    for n, seed in ((30, 0), (8, 1), (120, 2)):
+        cfg = AssemblyConfig(n_robots=n, obs_layout="official", shapes=("A", "M", "plus"))
+        grid, dense, *_ = twins(cfg, n_envs=3, seed=seed)
+        g = torch.Generator().manual_seed(seed)
+        half = cfg.physics.arena_half
+        for trial in range(4):
+            if trial % 2:
+                pos = (torch.rand(3, n, 2, generator=g) * 2 - 1) * half
+            else:  # on the shape: a robot at a random cell, jittered by up to a cell
+                pick = torch.randint(0, 10**6, (3, n), generator=g) % grid.cell_valid.sum(1, keepdim=True)
+                pos = torch.gather(grid.cells, 1, pick.unsqueeze(-1).expand(3, n, 2))
+                pos = pos + (torch.rand(3, n, 2, generator=g) - 0.5) * grid.l_cell[:, None, None]
+            for task in (grid, dense):
+                task.pos = pos.clone()
+                task.perception = task.perceive()
+            assert_same(grid, dense, grid.observation(), dense.observation(), f"n={n} trial {trial}")
+
+
+def test_a_shape_whose_cells_are_not_a_lattice_is_refused_by_grid_sensing():
+    r = get_shape("T")
+    jittered = Region(name="jitter", cells=r.cells + 0.3 * r.l_cell, l_cell=r.l_cell, grid=r.grid)
+    CellLattice([jittered], 0.4, 0.1, torch.device("cpu"))  # a shift keeps the lattice
+    shuffled = Region(name="shuffled", cells=r.cells[::-1].copy(), l_cell=r.l_cell, grid=r.grid)
+    with pytest.raises(ShapeError, match="numbered row by row"):
+        CellLattice([shuffled], 0.4, 0.1, torch.device("cpu"))
+    bent = r.cells.copy()
+    bent[3] += np.array([0.4, 0.1]) * r.l_cell
+    with pytest.raises(ShapeError, match="not a square lattice"):
+        CellLattice([Region(name="bent", cells=bent, l_cell=r.l_cell, grid=r.grid)], 0.4, 0.1, torch.device("cpu"))
+
+
+def test_cells_set_by_hand_are_sensed_densely_and_a_reset_restores_the_shapes():
+    task = AssemblyTask(AssemblyConfig(shapes=("T",)), n_envs=2)
+    task.reset(seed=0)
+    task.set_cells(torch.tensor([[[0.0, 0.0], [0.05, 0.0]]]).expand(2, 2, 2), l_cell=0.05)
+    assert task.lattice is None and task.perception.occupied.shape == (2, 2)
+    task.reset(seed=1)  # the configured shape again, in every slot it needs
+    assert int(task.cell_valid[0].sum()) == get_shape("T").n_cell
