@@ -136,6 +136,21 @@ def test_meanshift_exploration_ignores_own_occupancy():
     close(u, [5 * m_fill + 15 * m_exp + consensus, 0.0])
 
 
+@pytest.mark.parametrize("r_avoid", [None, 0.5])  # the equality radius (inside the window) and one beyond r_sense
+def test_meanshift_over_the_sensing_window_equals_meanshift_over_all_cells(r_avoid):
+    """Grid sensing hands Mean-shift a window of cells per robot; its command is the one over every cell."""
+    cfg = AssemblyConfig(shapes=("R", "plus"), obs_layout="official")
+    ctrl = MeanShiftController(MeanShiftConfig(r_avoid=r_avoid))
+    grid, dense = AssemblyTask(cfg, n_envs=3, sensing="grid"), AssemblyTask(cfg, n_envs=3, sensing="dense")
+    grid.reset(seed=4), dense.reset(seed=4)
+    for _ in range(40):
+        a, b = ctrl.desired_velocity(grid.state), ctrl.desired_velocity(dense.state)
+        close(a, b, atol=2e-5)
+        action = ctrl(dense)
+        grid.step(action), dense.step(action)  # the same states on both sides
+    assert grid.perception.cell_window_ids.shape[-1] < grid.cells.shape[1]  # a window, not every cell
+
+
 def test_meanshift_avoidance():
     # two robots 0.15 apart, far (3 m) from the only cell; collision distance 2 * 0.1
     task = make_task([(-1.0, 0.0), (-0.85, 0.0)], cells=[(2.0, 0.0)])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lamarl.errors import ShapeError
+from lamarl.errors import ConfigError, ShapeError
 from lamarl.shapes import Region, get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 from lamarl.tasks.sensing import CellLattice
@@ -25,9 +25,19 @@ def twins(cfg: AssemblyConfig, n_envs: int, seed: int):
 
 def assert_same(grid: AssemblyTask, dense: AssemblyTask, obs_g, obs_d, where: str):
     for f in fields(grid.perception):
+        if f.name.startswith("cell_window"):  # the cells tested: a window against every cell, checked below
+            continue
         a, b = getattr(grid.perception, f.name), getattr(dense.perception, f.name)
         assert torch.equal(a, b), f"{where}: perception.{f.name} differs"
     assert torch.equal(obs_g, obs_d), f"{where}: observation differs"
+    # the window holds every cell within r_sense, at the distance dense sensing measures
+    # (window cells are distinct: with the same distances and as many within r_sense, they are all of them)
+    p, q, r = grid.perception, dense.perception, grid.config.r_sense
+    ok = p.cell_window_ids >= 0
+    d_at = torch.gather(q.cell_window_dist, 2, p.cell_window_ids.clamp_min(0))
+    assert torch.equal(p.cell_window_dist[ok], d_at[ok]), f"{where}: window distances differ"
+    n_w, n_d = (p.cell_window_dist < r).sum(-1), (q.cell_window_dist < r).sum(-1)
+    assert torch.equal(n_w, n_d), f"{where}: the window misses a sensed cell"
 
 
 @pytest.mark.parametrize("layout", ["official", "paper"])
@@ -52,7 +62,7 @@ def test_grid_equals_dense_along_random_rollouts(layout):
 
 def test_grid_equals_dense_for_states_drawn_anywhere():
     """Robots anywhere in the arena and packed on the shape (occupancy, crowded windows), several sizes."""
-    for n, seed in ((30, 0), (8, 1), (120, 2)):
+    for n, seed in ((30, 0), (60, 1), (120, 2)):  # smaller swarms have shapes smaller than the window: dense
         cfg = AssemblyConfig(n_robots=n, obs_layout="official", shapes=("A", "M", "plus"))
         grid, dense, *_ = twins(cfg, n_envs=3, seed=seed)
         g = torch.Generator().manual_seed(seed)
@@ -88,5 +98,16 @@ def test_cells_set_by_hand_are_sensed_densely_and_a_reset_restores_the_shapes():
     task.reset(seed=0)
     task.set_cells(torch.tensor([[[0.0, 0.0], [0.05, 0.0]]]).expand(2, 2, 2), l_cell=0.05)
     assert task.lattice is None and task.perception.occupied.shape == (2, 2)
-    task.reset(seed=1)  # the configured shape again, in every slot it needs
-    assert int(task.cell_valid[0].sum()) == get_shape("T").n_cell
+    task.reset(seed=1, env_index=[0])  # env 0 gets the configured shape, in every slot it needs; env 1 keeps its cells
+    assert int(task.cell_valid[0].sum()) == get_shape("T").n_cell and int(task.cell_valid[1].sum()) == 2
+    assert task.perception.occupied.shape == (2, get_shape("T").n_cell)
+    task.step(torch.zeros(2, 30, 2))
+    with pytest.raises(ConfigError, match="cell_valid"):
+        task.set_cells(torch.zeros(2, 3, 2), 0.05, cell_valid=torch.ones(2, 4, dtype=torch.bool))
+    with pytest.raises(ConfigError, match="l_cell"):
+        task.set_cells(torch.zeros(2, 3, 2), [0.05, 0.05, 0.05])
+
+
+def test_a_sensing_range_that_spans_the_shapes_is_sensed_densely():
+    assert AssemblyTask(AssemblyConfig(shapes=("T",))).lattice is not None
+    assert AssemblyTask(AssemblyConfig(shapes=("T",), r_sense=3.0)).lattice is None

@@ -7,7 +7,8 @@ Follows ``docs/meanshift.md`` (the authors' Matlab code) for the three velocity 
   1 beyond (the Matlab halo is 30 cell rings; §2.1, §3.1);
 * exploration ``v_exp = k_fill (m_fill - p) + k_explore (m_exp - p)``: cosine-kernel mean points over all
   cells (fill) and over the cells not occupied by a *neighbour* (explore; the robot itself is not counted),
-  within the kernel radius ``r_sense`` (§3.2);
+  within the kernel radius ``r_sense`` (§3.2). The sums run over the perception's cell window
+  (``cell_window_ids``), which holds the kernel's whole support: the sums over all cells, in another order;
 * interaction ``v_int = k_avoid * sum_j (d_c/d - 1) unit(p_i - p_j)`` for neighbours closer than the
   collision distance ``d_c = 2 r_avoid``, plus ``k_consensus * mean_j (v_j - v_i)`` (§3.3); both terms
   are shared with the rule controller (:mod:`lamarl.controllers.terms`).
@@ -56,6 +57,19 @@ class MeanShiftConfig(BaseModel):
     )
 
 
+def _cells_around(state: StateView, r_cover: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cell ids and distances ``[E, N, W]`` holding every cell within ``r_sense`` (the kernel's support) and
+    within ``r_cover`` (what a robot covers) of each robot: the perception's window, unless a robot covers
+    cells beyond it; then every cell."""
+    p = state.perception
+    E, C = state.cells.shape[:2]
+    if r_cover < state.r_sense or p.cell_window_ids.shape[-1] == C:
+        return p.cell_window_ids, p.cell_window_dist
+    ids = torch.where(state.cell_valid, torch.arange(C, device=state.cells.device), -1).unsqueeze(1)
+    d = torch.cdist(state.position, state.cells).masked_fill(ids < 0, float("inf"))
+    return ids.expand_as(d), d
+
+
 class MeanShiftController:
     def __init__(self, config: MeanShiftConfig | None = None) -> None:
         self.config = config or MeanShiftConfig()
@@ -69,13 +83,19 @@ class MeanShiftController:
         dist_q = to_q.norm(dim=-1, keepdim=True)
         grey = (dist_q / g.halo_width).clamp(max=1.0) * (~p.in_region).unsqueeze(-1)
         v_ent = g.k_enter * grey * to_q / dist_q.clamp_min(1e-8)
-        # exploration over the cells within the kernel radius
-        rel_c = state.cells.unsqueeze(1) - pos.unsqueeze(2)  # [E, N, C, 2]
-        d_c = rel_c.norm(dim=-1)
-        rho = cosine_kernel(d_c, state.r_sense) * state.cell_valid.unsqueeze(1)
+        # exploration over the cells within the kernel radius: the cells each robot was tested against
         r_avoid = equality_r_avoid(state, g.r_avoid)
-        near_cells = (d_c < r_avoid).to(pos.dtype)  # robot i covers the cell
-        covered = near_cells.sum(1, keepdim=True) - near_cells  # covered by robots other than i
+        ids, d_c = _cells_around(state, float(r_avoid.max()))  # [E, N, W]
+        E, C = state.cells.shape[:2]
+        safe = ids.clamp_min(0)
+        rel_c = state.cells.reshape(-1, 2)[safe + (torch.arange(E, device=pos.device) * C).view(E, 1, 1)]
+        rel_c = rel_c - pos.unsqueeze(2)  # [E, N, W, 2]
+        rho = cosine_kernel(d_c, state.r_sense) * (ids >= 0)
+        near_cells = ((d_c < r_avoid) & (ids >= 0)).to(pos.dtype)  # robot i covers the cell
+        count = torch.zeros(E, C, dtype=pos.dtype, device=pos.device).scatter_add_(
+            1, safe.view(E, -1), near_cells.view(E, -1)
+        )  # robots covering each cell
+        covered = torch.gather(count, 1, safe.view(E, -1)).view_as(near_cells) - near_cells  # by robots other than i
         rho_free = rho * (covered <= 0)
         m_fill = (rho.unsqueeze(-1) * rel_c).sum(2) / rho.sum(-1, keepdim=True).clamp_min(1e-12)
         m_exp = (rho_free.unsqueeze(-1) * rel_c).sum(2) / rho_free.sum(-1, keepdim=True).clamp_min(1e-12)

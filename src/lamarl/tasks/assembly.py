@@ -238,6 +238,8 @@ class AssemblyTask:
             if sensing == "grid" and cfg.r_avoid <= cfg.r_sense
             else None
         )
+        if self.lattice is not None and self.lattice.offsets.numel() >= max(r.n_cell for r in self.regions):
+            self.lattice = None  # a sensing range that spans the shapes: testing every cell is cheaper
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
         E, N = n_envs, cfg.n_robots
@@ -329,15 +331,20 @@ class AssemblyTask:
             self.grid_world[idx] = self.lattice.world(s, c, si, off)
 
     def set_cells(self, cells: torch.Tensor, l_cell: float | torch.Tensor, cell_valid: torch.Tensor | None = None):
-        """Make any cells ``[n_envs, C, 2]`` (world frame, m) the target, with cell side ``l_cell``, and
-        perceive them. They need not be a lattice: the task senses them densely from now on (a reset
-        places the configured shapes again)."""
+        """Make any cells ``[n_envs, C, 2]`` (world frame, m) the target, with cell side ``l_cell`` (one value
+        or one per env), and perceive them. They need not be a lattice: the task senses cells densely from
+        now on, the configured shapes too once a reset places them again."""
         cells = torch.as_tensor(cells, dtype=torch.float32, device=self.device)
         if cells.ndim != 3 or cells.shape[0] != self.n_envs or cells.shape[2] != 2:
             raise ConfigError(f"cells must be [n_envs={self.n_envs}, C, 2], got {tuple(cells.shape)}")
-        valid = torch.ones(cells.shape[:2], dtype=torch.bool) if cell_valid is None else cell_valid
+        valid = torch.ones(cells.shape[:2], dtype=torch.bool) if cell_valid is None else torch.as_tensor(cell_valid)
+        if tuple(valid.shape) != tuple(cells.shape[:2]):
+            raise ConfigError(f"cell_valid must be {tuple(cells.shape[:2])}, got {tuple(valid.shape)}")
+        side = torch.as_tensor(l_cell, dtype=torch.float32, device=self.device).reshape(-1)
+        if side.numel() not in (1, self.n_envs) or not bool((side > 0).all()):
+            raise ConfigError(f"l_cell must be one positive value or {self.n_envs}, got {side.tolist()}")
         self.cells, self.cell_valid = cells.clone(), valid.to(device=self.device, dtype=torch.bool).clone()
-        self.l_cell = torch.as_tensor(l_cell, dtype=torch.float32, device=self.device).expand(self.n_envs).clone()
+        self.l_cell = side.expand(self.n_envs).clone()
         self.lattice = None
         self.perception = self.perceive()
 
@@ -381,7 +388,10 @@ class AssemblyTask:
         """Perceive again in the envs of ``env_index`` (all: None); the others keep their perception (and
         their random cell subsets) untouched."""
         fresh = self.perceive()
-        if env_index is None or self.perception is None:
+        same_slots = self.perception is not None and all(
+            getattr(fresh, f.name).shape == getattr(self.perception, f.name).shape for f in fields(Perception)
+        )
+        if env_index is None or not same_slots:  # all envs; also when set_cells changed the cell slots
             self.perception = fresh
             return
         idx = _as_index(env_index, self.n_envs, self.device)
@@ -480,6 +490,8 @@ class AssemblyTask:
             free_cell_pos=free_pos,
             collisions=collisions,
             n_collision_pairs=torch.triu(collide_pairs, diagonal=1).sum((1, 2)),
+            cell_window_ids=cells.window_ids,
+            cell_window_dist=cells.window_dist,
         )
 
     def _cell_positions(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -60,6 +60,11 @@ class Perception:
     free_cell_pos: torch.Tensor  # [E, N, M, 2] world positions of those cells (m, 0 where padded)
     collisions: torch.Tensor  # [E, N] bool, another robot closer than 2 r_avoid
     n_collision_pairs: torch.Tensor  # [E] long, robot pairs closer than 2 r_avoid
+    # the cells each robot was tested against, W slots: every cell within r_sense is among them (grid
+    # sensing: a window of the shape's lattice; dense: every cell), so a controller summing over the cells
+    # a robot senses can sum over these instead of over all C
+    cell_window_ids: torch.Tensor  # [E, N, W] long, ascending, -1 for a slot without a cell
+    cell_window_dist: torch.Tensor  # [E, N, W] distance (m) to those cells, inf for a slot without one
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ states, partial resets and shape switches included):
   and it serves any set of cells (:meth:`AssemblyTask.set_cells <lamarl.tasks.assembly.AssemblyTask.set_cells>`).
 * :func:`sense_grid` (the default) uses what the task's shapes are: the centres of a square lattice, rotated
   and shifted with the shape. Every cell within ``r_sense`` of a robot lies in a fixed window of lattice
-  offsets around the robot's own lattice position, so a robot tests ``W^2`` slots (225 at the default
-  sizes), however large the shape; occupancy is scattered from each robot to the few cells within
+  offsets around the robot's own lattice position, so a robot tests a fixed number of slots (170-190 at the
+  default sizes), however large the shape; occupancy is scattered from each robot to the few cells within
   ``r_avoid``; and a robot that senses no cell finds its nearest one among the shape's boundary cells (the
   nearest cell of a point further than a cell from the shape always is one: an interior cell has a closer
   neighbour). Its cost grows with the robots, not with the robots times the cells.
@@ -46,6 +46,8 @@ class CellSensing:
     obs_mask: torch.Tensor  # [E, N, M] bool
     free_ids: torch.Tensor  # [E, N, M] long, unoccupied sensed cells, -1 padded
     free_mask: torch.Tensor  # [E, N, M] bool
+    window_ids: torch.Tensor  # [E, N, W] long, the cells tested (all within r_sense among them), -1 padded
+    window_dist: torch.Tensor  # [E, N, W] their distances, inf where padded
 
 
 def distance(px: torch.Tensor, py: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor) -> torch.Tensor:
@@ -142,9 +144,9 @@ def sense_dense(
     occupied = (d < r_avoid).any(1)
     sensed = d < r_sense
     free = sensed & ~occupied[:, None, :]
-    ids = torch.arange(C, device=pos.device).expand(E, N, C)
+    ids = torch.where(cell_valid, torch.arange(C, device=pos.device), -1).unsqueeze(1).repeat(1, N, 1)
     picks = _pick(ids, sensed, free, in_region, layout, n_hc, keys)
-    return CellSensing(target_id, in_region, occupied, *picks)
+    return CellSensing(target_id, in_region, occupied, *picks, ids, d)
 
 
 # ---------------------------------------------------------------------------------------------- grid
@@ -308,4 +310,4 @@ def sense_grid(
         target_id = target_id.index_put((fe, fn), torch.gather(bids, 1, bslot.unsqueeze(-1)).squeeze(-1))
     in_region = near_d < (math.sqrt(2.0) / 2.0) * l_cell[:, None]
     picks = _pick(ids, sensed, free, in_region, layout, n_hc, keys)
-    return CellSensing(target_id, in_region, occupied, *picks)
+    return CellSensing(target_id, in_region, occupied, *picks, ids, d)
