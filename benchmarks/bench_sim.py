@@ -93,14 +93,14 @@ def bench_physics(E: int, N: int, device: torch.device, gen: torch.Generator, **
         return time_steps(step, device, **kw)[0]
 
 
-def make_task(E: int, N: int, device: torch.device, sensing: str = "grid", layout: str = "paper") -> AssemblyTask:
+def make_task(E: int, N: int, device: torch.device, sensing: str = "auto", layout: str = "paper") -> AssemblyTask:
     cfg = AssemblyConfig(n_robots=N, max_steps=None, obs_layout=layout)
     task = AssemblyTask(cfg, n_envs=E, device=device, sensing=sensing)
     task.reset(seed=0)
     return task
 
 
-def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, sensing="grid", layout="paper", **kw):
+def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, sensing="auto", layout="paper", **kw):
     task = make_task(E, N, device, sensing, layout)
 
     def step():
@@ -111,7 +111,7 @@ def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, sensi
         return time_steps(step, device, **kw)[0]
 
 
-def bench_meanshift(E: int, N: int, device: torch.device, sensing: str = "grid", settle: int = 0, **kw) -> float:
+def bench_meanshift(E: int, N: int, device: torch.device, sensing: str = "auto", settle: int = 0, **kw) -> float:
     """Seconds per closed-loop step; ``settle`` steps first, so that the swarm has entered the shape."""
     task = make_task(E, N, device, sensing)
     ctrl = MeanShiftController()

@@ -62,7 +62,7 @@ def test_grid_equals_dense_along_random_rollouts(layout):
 
 def test_grid_equals_dense_for_states_drawn_anywhere():
     """Robots anywhere in the arena and packed on the shape (occupancy, crowded windows), several sizes."""
-    for n, seed in ((30, 0), (60, 1), (120, 2)):  # smaller swarms have shapes smaller than the window: dense
+    for n, seed in ((30, 0), (8, 1), (120, 2)):
         cfg = AssemblyConfig(n_robots=n, obs_layout="official", shapes=("A", "M", "plus"))
         grid, dense, *_ = twins(cfg, n_envs=3, seed=seed)
         g = torch.Generator().manual_seed(seed)
@@ -108,6 +108,8 @@ def test_cells_set_by_hand_are_sensed_densely_and_a_reset_restores_the_shapes():
         task.set_cells(torch.zeros(2, 3, 2), [0.05, 0.05, 0.05])
 
 
-def test_a_sensing_range_that_spans_the_shapes_is_sensed_densely():
-    assert AssemblyTask(AssemblyConfig(shapes=("T",))).lattice is not None
+def test_auto_sensing_picks_the_faster_one():
+    assert AssemblyTask(AssemblyConfig(shapes=("T",)), sensing="grid").lattice is not None
     assert AssemblyTask(AssemblyConfig(shapes=("T",), r_sense=3.0)).lattice is None
+    assert AssemblyTask(AssemblyConfig(shapes=("T",))).lattice is None  # auto: 30 robots, dense is faster
+    assert AssemblyTask(AssemblyConfig(n_robots=300, shapes=("T",))).lattice is not None

@@ -190,7 +190,9 @@ class AssemblyTask:
     One ``torch.Generator`` (on the task's device) drives every random draw; ``reset(seed=s)`` reseeds it.
     ``sensing`` picks how cells are sensed (:mod:`lamarl.tasks.sensing`): ``"grid"``, a window of the shape's
     lattice around each robot, or ``"dense"``, every robot against every cell. Both give the same
-    numbers; dense serves cells set by :meth:`set_cells` and ``r_avoid > r_sense``.
+    numbers. ``"auto"`` (the default) is grid where grid is faster (shapes of more than four windows of
+    cells: larger swarms than the default 30 robots). Grid cannot serve cells set by :meth:`set_cells` or
+    ``r_avoid > r_sense``; those are sensed densely.
     """
 
     def __init__(
@@ -199,7 +201,7 @@ class AssemblyTask:
         n_envs: int = 1,
         device: str | torch.device = "cpu",
         reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
-        sensing: Literal["grid", "dense"] = "grid",
+        sensing: Literal["auto", "grid", "dense"] = "auto",
     ) -> None:
         self.config = config or AssemblyConfig()
         if n_envs < 1:
@@ -231,15 +233,22 @@ class AssemblyTask:
         self._bank_offset = torch.tensor(
             [max(0.0, min(cfg.offset_range, half - r.radius - 0.05)) for r in self.regions], device=self.device
         )
-        if sensing not in ("grid", "dense"):
-            raise ConfigError(f"sensing must be 'grid' or 'dense', got {sensing!r}")
+        if sensing not in ("auto", "grid", "dense"):
+            raise ConfigError(f"sensing must be 'auto', 'grid' or 'dense', got {sensing!r}")
         self.lattice = (
             CellLattice(self.regions, cfg.r_sense, cfg.r_avoid, self.device)
-            if sensing == "grid" and cfg.r_avoid <= cfg.r_sense
+            if sensing != "dense" and cfg.r_avoid <= cfg.r_sense
             else None
         )
-        if self.lattice is not None and self.lattice.offsets.numel() >= max(r.n_cell for r in self.regions):
-            self.lattice = None  # a sensing range that spans the shapes: testing every cell is cheaper
+        if (
+            sensing == "auto"
+            and self.lattice is not None
+            and 4 * self.lattice.offsets.numel() > max(r.n_cell for r in self.regions)
+        ):
+            # a window not much smaller than the shapes: testing every cell takes fewer, larger tensor ops,
+            # which is faster here (30 robots: 484 cells against 185 slots, equal at 1024 envs, dense 1.4x
+            # faster at one env; 1000 robots: grid 8x faster, benchmarks/bench_sim.py)
+            self.lattice = None
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
         E, N = n_envs, cfg.n_robots
