@@ -112,7 +112,8 @@ def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, sensi
 
 
 def bench_meanshift(E: int, N: int, device: torch.device, sensing: str = "auto", settle: int = 0, **kw) -> float:
-    """Seconds per closed-loop step; ``settle`` steps first, so that the swarm has entered the shape."""
+    """Seconds per closed-loop step; ``settle`` steps first (with grid sensing, the same states whatever
+    ``sensing``), so that the swarm has entered the shape."""
     task = make_task(E, N, device, sensing)
     ctrl = MeanShiftController()
 
@@ -120,8 +121,12 @@ def bench_meanshift(E: int, N: int, device: torch.device, sensing: str = "auto",
         task.step(ctrl(task))
 
     with torch.no_grad():
-        for _ in range(settle):
-            step()
+        if settle:
+            lead = make_task(E, N, device, "grid")
+            for _ in range(settle):
+                lead.step(ctrl(lead))
+            task.pos, task.vel = lead.pos.clone(), lead.vel.clone()
+            task.perception = task.perceive()
         return time_steps(step, device, **kw)[0]
 
 
@@ -191,31 +196,10 @@ def bench_reference(repeats: int, steps: int = 50) -> float:
     return statistics.median(times)
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="short run: 3 repeats of ~0.15 s each")
-    ap.add_argument("--repeats", type=int, default=None, help="repeats per number (median reported)")
-    ap.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    ap.add_argument("--max-gb", type=float, default=4.0, help="skip combinations estimated above this")
-    args = ap.parse_args(argv)
-
-    torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    repeats = args.repeats or (3 if args.quick else 7)
-    kw = dict(repeats=repeats, target_s=0.15 if args.quick else 1.0, max_steps=200 if args.quick else 2000)
-    gen = torch.Generator(device=device).manual_seed(0)
-
-    print(f"# lamarl simulator benchmark{' (--quick)' if args.quick else ''}\n")
-    print(
-        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), device {device}, "
-        f"{platform.processor() or platform.machine()}, python {platform.python_version()}; "
-        f"median of {repeats} repeats; robot-steps/s = n_envs * N * steps / s\n"
-    )
-
+def simulator_table(args, device: torch.device, gen: torch.Generator, kw: dict, results: dict) -> None:
+    """(a) and (b): physics alone and the task step, over N and n_envs."""
     print("| N | n_envs | physics only (robot-steps/s) | task.step with obs (robot-steps/s) | task.step ms/step |")
     print("|---:|---:|---:|---:|---:|")
-    results = {}
     for N in N_ROBOTS:
         for E in N_ENVS:
             cells = []
@@ -234,6 +218,9 @@ def main(argv: list[str] | None = None) -> None:
                 cells += [fmt_rate(s, E, N), f"{s * 1e3:.2f}"]
             print(f"| {N} | {E} | " + " | ".join(cells) + " |", flush=True)
 
+
+def controller_table(device: torch.device, kw: dict, results: dict) -> None:
+    """(c): Mean-shift in closed loop at N = 30."""
     print("\n| controller | N | n_envs | closed loop (robot-steps/s) | ms/step |")
     print("|---|---:|---:|---:|---:|")
     for E in (1, 64):
@@ -241,27 +228,75 @@ def main(argv: list[str] | None = None) -> None:
         results[("meanshift", 30, E)] = s
         print(f"| Mean-shift + task.step | 30 | {E} | {fmt_rate(s, E, 30)} | {s * 1e3:.2f} |", flush=True)
 
-    print(
-        "\n| sensing (task.step, random actions) | layout | N | n_envs | dense ms/step | grid ms/step | grid speed-up |"
-    )
-    print("|---|---|---:|---:|---:|---:|---:|")
-    for layout in ("official", "paper"):
-        for N, E in ((30, 1), (30, 1024), (300, 1), (1000, 1)):
-            if task_bytes(E, N) / 1e9 > args.max_gb:
-                continue
-            dense = bench_task(E, N, device, gen, sensing="dense", layout=layout, **kw)
-            grid = bench_task(E, N, device, gen, sensing="grid", layout=layout, **kw)
-            print(
-                f"| | {layout} | {N} | {E} | {dense * 1e3:.2f} | {grid * 1e3:.2f} | {dense / grid:.2f}x |", flush=True
-            )
 
-    print("\n| Mean-shift closed loop, one env, after 100 steps | N | steps/s | us per robot-step | vs N = 30 |")
-    print("|---|---:|---:|---:|---:|")
-    base = None
-    for N in (30, 100, 300, 1000):
-        s = bench_meanshift(1, N, device, settle=100, **kw)
-        base = base or s / 30
-        print(f"| | {N} | {1 / s:,.1f} | {s / N * 1e6:.1f} | {s / N / base:.2f}x |", flush=True)
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short run: 3 repeats of ~0.15 s each")
+    ap.add_argument("--repeats", type=int, default=None, help="repeats per number (median reported)")
+    ap.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--max-gb", type=float, default=4.0, help="skip combinations estimated above this")
+    ap.add_argument(
+        "--sections",
+        default="simulator,sensing,scaling,reference",
+        help="comma-separated: simulator (physics, task.step), sensing (grid vs dense), scaling (Mean-shift "
+        "N = 30..1000), reference (Mean-shift at N = 30 and the robot-by-robot baseline)",
+    )
+    args = ap.parse_args(argv)
+    sections = set(args.sections.split(","))
+
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    repeats = args.repeats or (3 if args.quick else 7)
+    kw = dict(repeats=repeats, target_s=0.15 if args.quick else 1.0, max_steps=200 if args.quick else 2000)
+    gen = torch.Generator(device=device).manual_seed(0)
+
+    print(f"# lamarl simulator benchmark{' (--quick)' if args.quick else ''}\n")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s), device {device}, "
+        f"{platform.processor() or platform.machine()}, python {platform.python_version()}; "
+        f"median of {repeats} repeats; robot-steps/s = n_envs * N * steps / s\n"
+    )
+
+    results = {}
+    if "simulator" in sections:
+        simulator_table(args, device, gen, kw, results)
+    if "reference" in sections:
+        controller_table(device, kw, results)
+    if "sensing" in sections:
+        print(
+            "\n| sensing (task.step, random actions) | layout | N | n_envs | dense ms/step | grid ms/step "
+            "| grid speed-up |"
+        )
+        print("|---|---|---:|---:|---:|---:|---:|")
+        for layout in ("official", "paper"):
+            for N, E in ((30, 1), (30, 1024), (300, 1), (1000, 1)):
+                if task_bytes(E, N) / 1e9 > args.max_gb:
+                    continue
+                dense = bench_task(E, N, device, gen, sensing="dense", layout=layout, **kw)
+                grid = bench_task(E, N, device, gen, sensing="grid", layout=layout, **kw)
+                print(
+                    f"| | {layout} | {N} | {E} | {dense * 1e3:.2f} | {grid * 1e3:.2f} | {dense / grid:.2f}x |",
+                    flush=True,
+                )
+
+    if "scaling" in sections:
+        print(
+            "\n| Mean-shift closed loop, one env, after 100 steps | N | steps/s | us per robot-step | vs N = 30 "
+            "| dense sensing, us per robot-step | speed-up over dense |"
+        )
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        base = None
+        for N in (30, 100, 300, 1000):
+            s = bench_meanshift(1, N, device, settle=100, **kw)
+            d = bench_meanshift(1, N, device, sensing="dense", settle=100, **kw)
+            base = base or s / 30
+            print(
+                f"| | {N} | {1 / s:,.1f} | {s / N * 1e6:.1f} | {s / N / base:.2f}x | {d / N * 1e6:.1f} | {d / s:.2f}x |",
+                flush=True,
+            )
+    if "reference" not in sections:
+        return
 
     ref = bench_reference(repeats, steps=20 if args.quick else 100)
     print(
@@ -275,6 +310,8 @@ def main(argv: list[str] | None = None) -> None:
             ratio = (E / results[("task", 30, E)]) / (1 / ref)
             print(f"| task.step with obs | {E} | {ratio:.1f}x |")
 
+    if not {("physics", 30, 1), ("task", 30, 1), ("meanshift", 30, 1)} <= results.keys():
+        return
     print(
         "\nms/step at n_envs=1, N=30: "
         f"physics {results[('physics', 30, 1)] * 1e3:.3f} ms, "
