@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 
 from lamarl.controllers.base import Controller
@@ -78,10 +79,18 @@ class ShapeResult:
 
 
 def boundary_cells(cells: torch.Tensor, cell_valid: torch.Tensor, l_cell: torch.Tensor) -> torch.Tensor:
-    """``[E, C]`` bool: valid cells with fewer than 4 valid grid neighbours (the shape's rim)."""
-    d = torch.cdist(cells, cells)
-    adjacent = (d < 1.01 * l_cell.view(-1, 1, 1)) & cell_valid.unsqueeze(1) & cell_valid.unsqueeze(2)
-    return cell_valid & (adjacent.sum(-1) - 1 < 4)
+    """``[E, C]`` bool: valid cells with fewer than 4 valid grid neighbours (the shape's rim). Neighbours are
+    the cells within 1.01 cell sides, found by a k-d tree: C log C, not C^2, for a 1000-robot shape."""
+    from scipy.spatial import cKDTree
+
+    rim = torch.zeros_like(cell_valid)
+    for e in range(cells.shape[0]):
+        idx = cell_valid[e].nonzero().flatten()
+        xy = cells[e, idx].double().cpu().numpy()
+        pairs = cKDTree(xy).query_pairs(1.01 * float(l_cell[e]), output_type="ndarray")
+        degree = np.bincount(pairs.ravel(), minlength=len(xy))
+        rim[e, idx] = torch.as_tensor(degree < 4, device=cells.device)
+    return rim
 
 
 def collision_places(state: StateView, rim: torch.Tensor) -> torch.Tensor:
@@ -89,9 +98,7 @@ def collision_places(state: StateView, rim: torch.Tensor) -> torch.Tensor:
     p = state.perception
     close = torch.triu(p.pair_dist < 2.0 * state.r_avoid, diagonal=1)  # [E, N, N]
     outside = ~p.in_region
-    d_cell = torch.cdist(state.position, state.cells).masked_fill(~state.cell_valid.unsqueeze(1), float("inf"))
-    nearest = d_cell.argmin(-1)
-    near_rim = torch.gather(rim, 1, nearest)  # the robot sits on the outermost ring of cells
+    near_rim = torch.gather(rim, 1, p.target_cell_id)  # the robot's nearest cell is on the outermost ring
     pair = lambda flag: flag.unsqueeze(2) | flag.unsqueeze(1)
     entry = close & pair(outside)
     edge = close & ~entry & pair(near_rim)

@@ -489,6 +489,7 @@ class AssemblyTask:
             neighbor_mask=nmask,
             pair_dist=pair,
             target_cell=target_cell,
+            target_cell_id=cells.target_id,
             in_region=cells.in_region,
             occupied=cells.occupied,
             obs_cell_ids=cells.obs_ids,

@@ -50,6 +50,7 @@ class Perception:
     neighbor_mask: torch.Tensor  # [E, N, K] bool
     pair_dist: torch.Tensor  # [E, N, N] robot-robot distances (m, inf on the diagonal)
     target_cell: torch.Tensor  # [E, N, 2] world position of the nearest cell (m)
+    target_cell_id: torch.Tensor  # [E, N] long, that cell
     in_region: torch.Tensor  # [E, N] bool, nearest cell within half a cell diagonal
     occupied: torch.Tensor  # [E, C] bool, some robot within r_avoid of the cell
     obs_cell_ids: torch.Tensor  # [E, N, M] long, sensed cells listed in the observation, -1 padded
