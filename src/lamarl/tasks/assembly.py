@@ -404,8 +404,14 @@ class AssemblyTask:
             self.perception = fresh
             return
         idx = _as_index(env_index, self.n_envs, self.device)
+        merged = {}
         for f in fields(Perception):
-            getattr(self.perception, f.name)[idx] = getattr(fresh, f.name)[idx]
+            kept = getattr(self.perception, f.name)
+            if 0 in kept.stride():  # a broadcast view (dense sensing's cell ids): materialise it to write rows
+                kept = kept.contiguous()
+            kept[idx] = getattr(fresh, f.name)[idx]
+            merged[f.name] = kept
+        self.perception = Perception(**merged)
 
     def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Apply active forces ``action`` [E, N, 2]; returns (obs, reward, terminated, truncated, info)."""

@@ -144,7 +144,7 @@ def sense_dense(
     occupied = (d < r_avoid).any(1)
     sensed = d < r_sense
     free = sensed & ~occupied[:, None, :]
-    ids = torch.where(cell_valid, torch.arange(C, device=pos.device), -1).unsqueeze(1).repeat(1, N, 1)
+    ids = torch.where(cell_valid, torch.arange(C, device=pos.device), -1).unsqueeze(1).expand(E, N, C)  # a view
     picks = _pick(ids, sensed, free, in_region, layout, n_hc, keys)
     return CellSensing(target_id, in_region, occupied, *picks, ids, d)
 
