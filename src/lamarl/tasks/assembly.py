@@ -245,9 +245,9 @@ class AssemblyTask:
             and self.lattice is not None
             and 4 * self.lattice.offsets.numel() > max(r.n_cell for r in self.regions)
         ):
-            # a window not much smaller than the shapes: testing every cell takes fewer, larger tensor ops,
-            # which is faster here (30 robots: 484 cells against 185 slots, equal at 1024 envs, dense 1.4x
-            # faster at one env; 1000 robots: grid 8x faster, benchmarks/bench_sim.py)
+            # a window not much smaller than the shapes: testing every cell takes fewer, larger tensor ops
+            # (30 robots: 484 cells against 185 slots; dense 1.3x faster at one env, grid 1.3-1.8x at 1024
+            # envs; 1000 robots: grid 7-10x; benchmarks/bench_sim.py --sections sensing)
             self.lattice = None
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
