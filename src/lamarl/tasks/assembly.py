@@ -57,7 +57,7 @@ from lamarl.errors import ConfigError
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
-from lamarl.tasks.sensing import CellLattice, random_keys, sense_dense, sense_grid, to_world
+from lamarl.tasks.sensing import CellLattice, SensingRule, random_keys, sense_dense, sense_grid, to_world
 
 ObsLayout = Literal["paper", "official"]
 InitMode = Literal["mixed", "arena", "cluster"]
@@ -478,14 +478,14 @@ class AssemblyTask:
         collisions = collide_pairs.any(-1)
 
         keys = random_keys(self.generator, E, self.cells.shape[1], self.device) if cfg.obs_layout == "paper" else None
-        sense = dict(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc, keys=keys)
+        rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc)
         if self.lattice is None:
-            cells = sense_dense(pos, self.cells, self.cell_valid, self.l_cell, **sense)
+            cells = sense_dense(pos, self.cells, self.cell_valid, self.l_cell, rule, keys)
         else:
             cos, sin = torch.cos(self.rotation), torch.sin(self.rotation)
             cells = sense_grid(
                 self.lattice, pos, self.grid_world, self.cells, self.cell_valid, self.l_cell,
-                self.shape_index, cos, sin, self.offset, **sense,
+                self.shape_index, cos, sin, self.offset, rule, keys,
             )  # fmt: skip
         target_cell = torch.gather(self.cells, 1, cells.target_id.unsqueeze(-1).expand(E, N, 2))
         obs_pos = self._cell_positions(cells.obs_ids, cells.obs_mask)

@@ -50,6 +50,16 @@ class CellSensing:
     window_dist: torch.Tensor  # [E, N, W] their distances, inf where padded
 
 
+@dataclass(frozen=True)
+class SensingRule:
+    """The task's sensing constants, shared by both implementations."""
+
+    r_avoid: float  # a cell is occupied by a robot closer than this (m)
+    r_sense: float  # a robot senses cells closer than this (m)
+    layout: str  # "official" or "paper": which cells the observation lists, and how they are picked
+    n_hc: int  # cells listed per robot
+
+
 def distance(px: torch.Tensor, py: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor) -> torch.Tensor:
     """Euclidean distance from robots to cells, broadcast; one formula for both implementations, so that
     they agree to the last bit (``torch.cdist`` switches to a matrix-product form on large inputs)."""
@@ -126,15 +136,12 @@ def sense_dense(
     cells: torch.Tensor,
     cell_valid: torch.Tensor,
     l_cell: torch.Tensor,
-    *,
-    r_avoid: float,
-    r_sense: float,
-    layout: str,
-    n_hc: int,
+    rule: SensingRule,
     keys: torch.Tensor | None = None,
 ) -> CellSensing:
     """Every robot against every cell: ``pos`` [E, N, 2], ``cells`` [E, C, 2], ``cell_valid`` [E, C],
     ``l_cell`` [E]; ``keys`` (:func:`random_keys`) for the paper layout."""
+    r_avoid, r_sense = rule.r_avoid, rule.r_sense
     E, N, _ = pos.shape
     C = cells.shape[1]
     d = distance(pos[..., 0:1], pos[..., 1:2], cells[:, None, :, 0], cells[:, None, :, 1])  # [E, N, C]
@@ -145,7 +152,7 @@ def sense_dense(
     sensed = d < r_sense
     free = sensed & ~occupied[:, None, :]
     ids = torch.where(cell_valid, torch.arange(C, device=pos.device), -1).unsqueeze(1).expand(E, N, C)  # a view
-    picks = _pick(ids, sensed, free, in_region, layout, n_hc, keys)
+    picks = _pick(ids, sensed, free, in_region, rule.layout, rule.n_hc, keys)
     return CellSensing(target_id, in_region, occupied, *picks, ids, d)
 
 
@@ -257,15 +264,12 @@ def sense_grid(
     cos: torch.Tensor,
     sin: torch.Tensor,
     offset: torch.Tensor,
-    *,
-    r_avoid: float,
-    r_sense: float,
-    layout: str,
-    n_hc: int,
+    rule: SensingRule,
     keys: torch.Tensor | None = None,
 ) -> CellSensing:
     """:func:`sense_dense`'s result from a window of lattice slots per robot. ``grid_world`` [E, G, 2] is
     :meth:`CellLattice.world` for the envs' current shapes and poses (the task keeps it with its cells)."""
+    r_avoid, r_sense = rule.r_avoid, rule.r_sense
     E, N, _ = pos.shape
     G, w = grid_world.shape[1], lattice.width
     # the robot's lattice position, rounded: the centre of its window
@@ -309,5 +313,5 @@ def sense_grid(
         near_d = near_d.index_put((fe, fn), bd)
         target_id = target_id.index_put((fe, fn), torch.gather(bids, 1, bslot.unsqueeze(-1)).squeeze(-1))
     in_region = near_d < (math.sqrt(2.0) / 2.0) * l_cell[:, None]
-    picks = _pick(ids, sensed, free, in_region, layout, n_hc, keys)
+    picks = _pick(ids, sensed, free, in_region, rule.layout, rule.n_hc, keys)
     return CellSensing(target_id, in_region, occupied, *picks, ids, d)
