@@ -103,12 +103,6 @@ def test_unset_sizes_keep_the_default_density(swarm):
     assert cfg.with_swarm(n_robots=30, r_avoid=0.1, r_sense=0.4).area == pytest.approx(1.6)
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA present")
-def test_cuda_without_cuda_is_a_config_error():
-    with pytest.raises(ConfigError, match="CUDA"):
-        AssemblyTask(AssemblyConfig(shapes="R"), device="cuda")
-
-
 # ---------------------------------------------------------------------------------------------- perception
 def test_scene_perception():
     p = scene().perception

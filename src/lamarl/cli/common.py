@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from lamarl.device import resolve_device
 from lamarl.errors import ConfigError, validation_message
 from lamarl.tables import result_rows
 from lamarl.tasks.assembly import AssemblyConfig
@@ -72,8 +73,9 @@ def check_shapes(names: list[str], cfg: AssemblyConfig) -> None:
 
 
 def set_threads(device: str, threads: int = 1) -> None:
-    """1 torch thread on CPU by default (the machine is shared; see the benchmarks)."""
-    if device == "cpu":
+    """1 torch thread on CPU by default (the machine is shared; see the benchmarks). Checks the device
+    first, so that a command refuses it before it starts any work or progress display."""
+    if resolve_device(device).type == "cpu":
         torch.set_num_threads(threads)
 
 

@@ -132,5 +132,7 @@ class ActorController:
                 f"policy expects observations of {self.actor.obs_dim} numbers but the task gives {obs.shape[-1]} "
                 "(check --obs-layout, n_hn, n_hc)"
             )
+        if next(self.actor.parameters()).device != obs.device:
+            self.actor.to(obs.device)  # a policy file loads on the CPU; the task may run elsewhere
         with torch.no_grad():
             return self.actor(obs)

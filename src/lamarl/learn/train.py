@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from lamarl.device import resolve_device
 from lamarl.errors import ConfigError, LamarlError
 from lamarl.learn.airl import UNIFORM_LOG_PI, gaussian_log_pi
 from lamarl.learn.buffer import ReplayBuffer
@@ -67,8 +68,7 @@ class Trainer:
         from lamarl.functions.bundle import load_bundle
 
         self.cfg, self.run_dir, self.progress = cfg, Path(run_dir), progress
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("--device cuda requested but CUDA is not available")
+        resolve_device(cfg.device)
         self.bundle = load_bundle(cfg.functions)
         if cfg.alpha > 0 and not self.bundle.has_prior:
             raise ConfigError(

@@ -53,6 +53,7 @@ from typing import Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
 from lamarl.sim.physics import PhysicsConfig, integrate
@@ -207,9 +208,7 @@ class AssemblyTask:
         if n_envs < 1:
             raise ConfigError(f"n_envs must be >= 1, got {n_envs}")
         self.n_envs = n_envs
-        self.device = torch.device(device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("device 'cuda' requested but CUDA is not available")
+        self.device = resolve_device(device)
         self.reward_fn = reward_fn
         cfg = self.config
         self.regions: list[Region] = [

@@ -1,0 +1,25 @@
+"""Which torch device a run uses: ``cpu`` or ``cuda[:N]``, checked once with a message a user can act on."""
+
+from __future__ import annotations
+
+import torch
+
+from lamarl.errors import ConfigError
+
+
+def resolve_device(name: str | torch.device) -> torch.device:
+    """``name`` as a :class:`torch.device`, refused with one clear line when this machine cannot run it."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as exc:
+        raise ConfigError(f"unknown device {str(name)!r}: use cpu or cuda (cuda:N for the N-th GPU)") from exc
+    if device.type == "cpu":
+        return device
+    if device.type != "cuda":
+        raise ConfigError(f"device {str(name)!r} is not supported: use cpu or cuda")
+    if not torch.cuda.is_available():
+        build = f"torch {torch.__version__}" + ("" if torch.version.cuda else ", a build without CUDA")
+        raise ConfigError(f"device {str(name)!r} requested but CUDA is not available ({build})")
+    if device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"device {str(name)!r} requested but this machine has {torch.cuda.device_count()} GPU(s)")
+    return device
