@@ -7,7 +7,8 @@ Measures robot-steps per second (n_envs * n_robots * steps / wall time) for
   observation building; 26 letters, paper layout, 190-dim observations);
 * (c) Mean-shift in closed loop at N = 30: controller + task step;
 * (d) grid against dense cell sensing (:mod:`lamarl.tasks.sensing`), ``task.step`` in the same run, and
-  the scaling of Mean-shift's closed loop with N in one env: cost per robot-step from N = 30 to 1000.
+  the scaling of Mean-shift's closed loop with N in one env: cost per robot-step from N = 30 to 1000,
+  against dense cell sensing and against the robot-robot pair matrix (:mod:`lamarl.sim.neighbours`).
 
 Actions are uniform random in [-1, 1]^2, drawn inside the timed loop (cheap next to the step). Each
 number is the median over several repeats after one warm-up step; one torch thread. Combinations whose
@@ -93,9 +94,11 @@ def bench_physics(E: int, N: int, device: torch.device, gen: torch.Generator, **
         return time_steps(step, device, **kw)[0]
 
 
-def make_task(E: int, N: int, device: torch.device, sensing: str = "auto", layout: str = "paper") -> AssemblyTask:
+def make_task(
+    E: int, N: int, device: torch.device, sensing: str = "auto", layout: str = "paper", pairs: str = "auto"
+) -> AssemblyTask:
     cfg = AssemblyConfig(n_robots=N, max_steps=None, obs_layout=layout)
-    task = AssemblyTask(cfg, n_envs=E, device=device, sensing=sensing)
+    task = AssemblyTask(cfg, n_envs=E, device=device, sensing=sensing, pairs=pairs)
     task.reset(seed=0)
     return task
 
@@ -111,10 +114,12 @@ def bench_task(E: int, N: int, device: torch.device, gen: torch.Generator, sensi
         return time_steps(step, device, **kw)[0]
 
 
-def bench_meanshift(E: int, N: int, device: torch.device, sensing: str = "auto", settle: int = 0, **kw) -> float:
+def bench_meanshift(
+    E: int, N: int, device: torch.device, sensing: str = "auto", settle: int = 0, pairs: str = "auto", **kw
+) -> float:
     """Seconds per closed-loop step; ``settle`` steps first (with grid sensing, the same states whatever
-    ``sensing``), so that the swarm has entered the shape."""
-    task = make_task(E, N, device, sensing)
+    ``sensing`` and ``pairs``), so that the swarm has entered the shape."""
+    task = make_task(E, N, device, sensing, pairs=pairs)
     ctrl = MeanShiftController()
 
     def step():
@@ -283,16 +288,19 @@ def main(argv: list[str] | None = None) -> None:
     if "scaling" in sections:
         print(
             "\n| Mean-shift closed loop, one env, after 100 steps | N | steps/s | us per robot-step | vs N = 30 "
-            "| dense sensing, us per robot-step | speed-up over dense |"
+            "| dense sensing, us per robot-step | speed-up over dense | pair matrix, us per robot-step "
+            "| speed-up over the pair matrix |"
         )
-        print("|---|---:|---:|---:|---:|---:|---:|")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
         base = None
         for N in (30, 100, 300, 1000):
             s = bench_meanshift(1, N, device, settle=100, **kw)
             d = bench_meanshift(1, N, device, sensing="dense", settle=100, **kw)
+            m = bench_meanshift(1, N, device, settle=100, pairs="dense", **kw)
             base = base or s / 30
             print(
-                f"| | {N} | {1 / s:,.1f} | {s / N * 1e6:.1f} | {s / N / base:.2f}x | {d / N * 1e6:.1f} | {d / s:.2f}x |",
+                f"| | {N} | {1 / s:,.1f} | {s / N * 1e6:.1f} | {s / N / base:.2f}x | {d / N * 1e6:.1f} | {d / s:.2f}x "
+                f"| {m / N * 1e6:.1f} | {m / s:.2f}x |",
                 flush=True,
             )
     if "reference" not in sections:

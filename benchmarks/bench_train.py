@@ -25,7 +25,7 @@ def one_iteration(
 ) -> dict:
     """Median seconds per episode-equivalent of one rollout of ``envs`` episodes plus its updates
     (``overrides``: other TrainConfig fields)."""
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    sync = (lambda: torch.cuda.synchronize(device)) if device.startswith("cuda") else (lambda: None)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = TrainConfig(
             preset=preset, episodes=10_000, envs=envs, seed=0, precision=precision, device=device, **overrides
@@ -63,7 +63,7 @@ def update_efficiency(batch_size: int = 512, device: str = "cpu", repeats: int =
     from lamarl.learn.buffer import Batch
     from lamarl.learn.maddpg import MADDPG
 
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    sync = (lambda: torch.cuda.synchronize(device)) if device.startswith("cuda") else (lambda: None)
     cfg = TrainConfig()
     obs_dim = cfg.task.obs_dim
     learner = MADDPG(obs_dim, 2, hidden=cfg.hidden, layers=cfg.layers, alpha=cfg.alpha, device=device)

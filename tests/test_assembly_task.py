@@ -208,7 +208,8 @@ def test_set_target_refreshes_the_perception():
         task.set_target(1, 0.5, (0.3, 0.0), env_index=env_index)
         fresh = task.perceive()  # the official pick draws nothing: perceiving again gives the same
         for f in fields(Perception):
-            assert torch.equal(getattr(task.perception, f.name), getattr(fresh, f.name)), f.name
+            kept, again = getattr(task.perception, f.name), getattr(fresh, f.name)
+            assert (kept is again is None) or torch.equal(kept, again), f.name
 
 
 def test_fewer_neighbours_kept_than_in_range():

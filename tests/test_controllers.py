@@ -222,12 +222,22 @@ def test_random_is_a_poor_baseline(letter_r_runs):
 # ---------------------------------------------------------------------------------------------- shared terms
 def test_shared_terms_push_apart_and_pull_velocities_together():
     from lamarl.controllers.terms import spring_repulsion, velocity_consensus
+    from lamarl.sim.neighbours import pair_values, within_radius
 
     pos = torch.tensor([[[0.0, 0.0], [0.15, 0.0], [2.0, 0.0]]])
     vel = torch.tensor([[[0.0, 0.0], [0.2, 0.0], [0.0, 1.0]]])
     dist = torch.cdist(pos, pos).masked_fill(torch.eye(3, dtype=torch.bool), math.inf)
+    other_p, other_v = pair_values(pos, None), pair_values(vel, None)
     # d_c 0.2: (0.2 / 0.15 - 1) = 1/3 along p_i - p_j; the linear spring scales it by d = 0.15
-    close(spring_repulsion(pos, dist, 0.2, 3.0, unit=True, eps=1e-6), [[[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]])
-    close(spring_repulsion(pos, dist, 0.2, 3.0, unit=False, eps=1e-8), [[[-0.15, 0.0], [0.15, 0.0], [0.0, 0.0]]])
+    push = [[[-1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]]
+    close(spring_repulsion(pos, other_p, dist, 0.2, 3.0, unit=True, eps=1e-6), push)
+    close(
+        spring_repulsion(pos, other_p, dist, 0.2, 3.0, unit=False, eps=1e-8), [[[-0.15, 0.0], [0.15, 0.0], [0.0, 0.0]]]
+    )
     # towards the neighbours' mean velocity; r2 has no neighbour within 0.4
-    close(velocity_consensus(vel, dist < 0.4, 2.0), [[[0.4, 0.0], [-0.4, 0.0], [0.0, 0.0]]])
+    close(velocity_consensus(vel, other_v, dist < 0.4, 2.0), [[[0.4, 0.0], [-0.4, 0.0], [0.0, 0.0]]])
+    # the same terms over a neighbour list (robot 2 has no partner: one inf slot)
+    ids, d_list = within_radius(pos, 0.4, 2.4)
+    assert ids.tolist() == [[[1], [0], [-1]]]
+    close(spring_repulsion(pos, pair_values(pos, ids), d_list, 0.2, 3.0, unit=True, eps=1e-6), push)
+    close(velocity_consensus(vel, pair_values(vel, ids), d_list < 0.4, 2.0), [[[0.4, 0.0], [-0.4, 0.0], [0.0, 0.0]]])

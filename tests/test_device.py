@@ -106,6 +106,18 @@ def test_generated_functions_serve_a_task_on_the_device(device):
     torch.testing.assert_close(reward.cpu(), bundle.reward(cpu))
 
 
+def test_the_neighbour_list_of_a_large_swarm_on_the_device(device):
+    from lamarl.sim.neighbours import within_radius
+
+    pos = (torch.rand(2, 500, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1) * 4.0
+    ids, dist = within_radius(pos, 0.4, 4.0)
+    ids_dev, dist_dev = within_radius(pos.to(device), 0.4, 4.0)
+    assert ids_dev.device.type == dist_dev.device.type == device
+    assert ids_dev.shape == ids.shape and float((ids_dev.cpu() == ids).float().mean()) > 0.999  # ties aside
+    finite = torch.isfinite(dist)
+    torch.testing.assert_close(dist_dev.cpu()[finite], dist[finite], atol=1e-6, rtol=1e-6)
+
+
 @pytest.mark.slow
 def test_training_resume_and_policy_file_on_the_device(device, tmp_path):
     """A run trains, evaluates, checkpoints and resumes on the device; its policy file loads anywhere and

@@ -28,7 +28,7 @@ def assert_same(grid: AssemblyTask, dense: AssemblyTask, obs_g, obs_d, where: st
         if f.name.startswith("cell_window"):  # the cells tested: a window against every cell, checked below
             continue
         a, b = getattr(grid.perception, f.name), getattr(dense.perception, f.name)
-        assert torch.equal(a, b), f"{where}: perception.{f.name} differs"
+        assert (a is b is None) or torch.equal(a, b), f"{where}: perception.{f.name} differs"
     assert torch.equal(obs_g, obs_d), f"{where}: observation differs"
     # the window holds every cell within r_sense, at the distance dense sensing measures
     # (window cells are distinct: with the same distances and as many within r_sense, they are all of them)

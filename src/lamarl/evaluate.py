@@ -27,6 +27,7 @@ import torch
 
 from lamarl.controllers.base import Controller
 from lamarl.metrics import coverage_rate, official_uniformity_of_counts, uniformity_of_counts, voronoi_counts
+from lamarl.sim.neighbours import pair_values
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 from lamarl.tasks.base import StateView
 
@@ -96,10 +97,13 @@ def boundary_cells(cells: torch.Tensor, cell_valid: torch.Tensor, l_cell: torch.
 def collision_places(state: StateView, rim: torch.Tensor) -> torch.Tensor:
     """``[E, 3]`` colliding pairs of the state at entry, edge and interior (``rim``: :func:`boundary_cells`)."""
     p = state.perception
-    close = torch.triu(p.pair_dist < 2.0 * state.r_avoid, diagonal=1)  # [E, N, N]
+    N = state.n_robots
+    close = p.pair_dist < 2.0 * state.r_avoid  # [E, N, P]
+    partner = torch.arange(N, device=close.device).view(1, 1, N) if p.pair_ids is None else p.pair_ids
+    close &= partner > torch.arange(N, device=close.device).view(1, N, 1)  # each pair once
     outside = ~p.in_region
     near_rim = torch.gather(rim, 1, p.target_cell_id)  # the robot's nearest cell is on the outermost ring
-    pair = lambda flag: flag.unsqueeze(2) | flag.unsqueeze(1)
+    pair = lambda flag: flag.unsqueeze(2) | pair_values(flag.unsqueeze(-1), p.pair_ids).squeeze(-1)
     entry = close & pair(outside)
     edge = close & ~entry & pair(near_rim)
     interior = close & ~entry & ~edge

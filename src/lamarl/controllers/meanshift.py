@@ -38,7 +38,14 @@ from __future__ import annotations
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from lamarl.controllers.terms import cosine_kernel, equality_r_avoid, spring_repulsion, velocity_consensus
+from lamarl.controllers.terms import (
+    cosine_kernel,
+    equality_r_avoid,
+    pairs_within,
+    spring_repulsion,
+    velocity_consensus,
+)
+from lamarl.sim.neighbours import pair_values
 from lamarl.tasks.base import StateView, Task
 
 
@@ -101,9 +108,9 @@ class MeanShiftController:
         m_exp = (rho_free.unsqueeze(-1) * rel_c).sum(2) / rho_free.sum(-1, keepdim=True).clamp_min(1e-12)
         v_exp = g.k_fill * m_fill + g.k_explore * m_exp
         # interaction
-        d = p.pair_dist
-        avoid = spring_repulsion(pos, d, 2.0 * r_avoid, g.k_avoid, unit=True, eps=1e-6)
-        consensus = velocity_consensus(vel, d <= state.r_sense, g.k_consensus)
+        ids, d = pairs_within(state, max(state.r_sense, 2.0 * float(r_avoid.max())))
+        avoid = spring_repulsion(pos, pair_values(pos, ids), d, 2.0 * r_avoid, g.k_avoid, unit=True, eps=1e-6)
+        consensus = velocity_consensus(vel, pair_values(vel, ids), d <= state.r_sense, g.k_consensus)
         return v_ent + v_exp + avoid + consensus
 
     def __call__(self, task: Task) -> torch.Tensor:

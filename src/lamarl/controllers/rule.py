@@ -15,7 +15,14 @@ from __future__ import annotations
 import torch
 from pydantic import BaseModel, ConfigDict
 
-from lamarl.controllers.terms import cosine_kernel, equality_r_avoid, spring_repulsion, velocity_consensus
+from lamarl.controllers.terms import (
+    cosine_kernel,
+    equality_r_avoid,
+    pairs_within,
+    spring_repulsion,
+    velocity_consensus,
+)
+from lamarl.sim.neighbours import pair_values
 from lamarl.tasks.base import Task
 
 
@@ -43,7 +50,8 @@ class RuleController:
         rel_cells = (p.obs_cell_pos - pos.unsqueeze(2)) * p.obs_cell_mask.unsqueeze(-1)
         psi = cosine_kernel(rel_cells.norm(dim=-1), state.r_sense) * p.obs_cell_mask
         v_exp = g.k_explore * (psi.unsqueeze(-1) * rel_cells).sum(2) / psi.sum(-1, keepdim=True).clamp_min(1e-8)
-        d = p.pair_dist  # [E, N, N], inf on the diagonal
-        avoid = spring_repulsion(pos, d, 2.0 * equality_r_avoid(state, g.r_avoid), g.k_avoid, unit=False, eps=1e-8)
-        consensus = velocity_consensus(vel, d < state.r_sense, g.k_consensus)
+        d_c = 2.0 * equality_r_avoid(state, g.r_avoid)
+        ids, d = pairs_within(state, max(state.r_sense, float(d_c.max())))  # [E, N, P]
+        avoid = spring_repulsion(pos, pair_values(pos, ids), d, d_c, g.k_avoid, unit=False, eps=1e-8)
+        consensus = velocity_consensus(vel, pair_values(vel, ids), d < state.r_sense, g.k_consensus)
         return (v_ent + v_exp + avoid + consensus).clamp(-1.0, 1.0)

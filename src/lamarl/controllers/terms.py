@@ -31,16 +31,35 @@ def equality_r_avoid(state: StateView, override: float | None = None) -> torch.T
     return torch.sqrt(area / (state.n_robots * math.pi)).view(-1, 1, 1)
 
 
+def pairs_within(state: StateView, radius: float) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """The perception's robot pairs ``(ids, dist)`` when they hold every robot within ``radius`` (m);
+    else the pair matrix (ids None, inf on the diagonal), for a controller reaching past the task's list."""
+    p = state.perception
+    if float(p.pair_reach) >= radius:
+        return p.pair_ids, p.pair_dist
+    pos = state.position
+    eye = torch.eye(pos.shape[1], dtype=torch.bool, device=pos.device)
+    return None, torch.cdist(pos, pos).masked_fill(eye, math.inf)
+
+
 def spring_repulsion(
-    pos: torch.Tensor, dist: torch.Tensor, d_c: torch.Tensor | float, gain: float, *, unit: bool, eps: float
+    pos: torch.Tensor,
+    other: torch.Tensor,
+    dist: torch.Tensor,
+    d_c: torch.Tensor | float,
+    gain: float,
+    *,
+    unit: bool,
+    eps: float,
 ) -> torch.Tensor:
     """``gain * sum_j (d_c / d_ij - 1) w_ij`` over the robots j closer than ``d_c`` (m): ``[E, N, 2]``.
 
-    ``w_ij = p_i - p_j`` (the authors' rule: a linear spring) or its unit vector (``unit``, Mean-shift);
-    ``dist`` ``[E, N, N]`` is inf on the diagonal, distances are floored at ``eps`` (m) against division
-    by zero (each controller keeps its own floor).
+    ``w_ij = p_i - p_j`` (the authors' rule: a linear spring) or its unit vector (``unit``, Mean-shift).
+    ``other`` ``[E, N, P, 2]`` holds the pair partners' positions and ``dist`` ``[E, N, P]`` their distances
+    (the perception's pairs, :func:`lamarl.sim.neighbours.pair_values`; inf for no partner). Distances are
+    floored at ``eps`` (m) against division by zero (each controller keeps its own floor).
     """
-    away = pos.unsqueeze(2) - pos.unsqueeze(1)  # [E, i, j, 2] = p_i - p_j
+    away = pos.unsqueeze(2) - other  # [E, i, j, 2] = p_i - p_j
     mag = torch.where(dist < d_c, d_c / dist.clamp_min(eps) - 1.0, torch.zeros_like(dist))
     push = mag.unsqueeze(-1) * away
     if unit:
@@ -48,11 +67,12 @@ def spring_repulsion(
     return gain * push.sum(2)
 
 
-def velocity_consensus(vel: torch.Tensor, near: torch.Tensor, gain: float) -> torch.Tensor:
-    """``gain * mean_j (v_j - v_i)`` over the robots j with ``near[e, i, j]`` (0 when none): ``[E, N, 2]`` m/s.
+def velocity_consensus(vel: torch.Tensor, other: torch.Tensor, near: torch.Tensor, gain: float) -> torch.Tensor:
+    """``gain * mean_j (v_j - v_i)`` over the partners j with ``near[e, i, j]`` (0 when none): ``[E, N, 2]`` m/s.
 
-    ``near`` ``[E, N, N]`` bool is the caller's neighbourhood (Mean-shift: ``d <= r_sense``, the rule: ``<``).
+    ``other`` ``[E, N, P, 2]``: the partners' velocities; ``near`` ``[E, N, P]`` bool is the caller's
+    neighbourhood (Mean-shift: ``d <= r_sense``, the rule: ``<``).
     """
     w = near.to(vel.dtype)
-    dv = vel.unsqueeze(1) - vel.unsqueeze(2)  # [E, i, j, 2] = v_j - v_i
+    dv = other - vel.unsqueeze(2)  # [E, i, j, 2] = v_j - v_i
     return gain * (w.unsqueeze(-1) * dv).sum(2) / w.sum(-1, keepdim=True).clamp_min(1.0)

@@ -6,6 +6,7 @@ code) plus a JSON header. ``lamarl eval shipped`` uses the policy trained for th
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from pathlib import Path
@@ -124,6 +125,7 @@ class ActorController:
 
     def __init__(self, actor: Actor) -> None:
         self.actor = actor
+        self._copies: dict[torch.device, Actor] = {}
 
     def __call__(self, task) -> torch.Tensor:
         obs = task.observation()
@@ -132,7 +134,14 @@ class ActorController:
                 f"policy expects observations of {self.actor.obs_dim} numbers but the task gives {obs.shape[-1]} "
                 "(check --obs-layout, n_hn, n_hc)"
             )
-        if next(self.actor.parameters()).device != obs.device:
-            self.actor.to(obs.device)  # a policy file loads on the CPU; the task may run elsewhere
         with torch.no_grad():
-            return self.actor(obs)
+            return self._on(obs.device)(obs)
+
+    def _on(self, device: torch.device) -> Actor:
+        """The actor on ``device``: a policy file loads on the CPU, the task may run elsewhere (a copy is
+        kept per device, so the caller's actor never moves)."""
+        if next(self.actor.parameters()).device == device:
+            return self.actor
+        if device not in self._copies:
+            self._copies[device] = copy.deepcopy(self.actor).to(device)
+        return self._copies[device]

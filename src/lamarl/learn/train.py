@@ -375,7 +375,8 @@ class Trainer:
         """Restore the newest readable checkpoint; a run killed before its first one restarts from episode 0.
 
         ``progress.csv`` and ``eval.csv`` are cut back to the restored episode, so no row appears twice."""
-        loaded = self.checkpoints.load(self._restore, map_location=self.cfg.device)
+        # on the CPU: generator states must be CPU tensors; load_state_dict copies to the parameters' device
+        loaded = self.checkpoints.load(self._restore, map_location="cpu")
         if loaded is None:
             self.log.event("no checkpoint yet: the run restarts from episode 0")
         elif loaded[1]:

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from lamarl.sim.neighbours import pair_values, use_list, within_radius
+
 
 class PhysicsConfig(BaseModel):
     """Physical constants (SI units). Defaults are the authors' values."""
@@ -27,14 +29,21 @@ class PhysicsConfig(BaseModel):
     v_max: float = Field(0.8, gt=0, description="per-component velocity clip (m/s)")
 
 
-def contact_forces(pos: torch.Tensor, cfg: PhysicsConfig) -> torch.Tensor:
+def contact_forces(pos: torch.Tensor, cfg: PhysicsConfig, pairs: str = "auto") -> torch.Tensor:
     """Pairwise Hooke forces ``k * overlap * unit(p_i - p_j)`` summed over j; ``[E, N, 2]`` -> ``[E, N, 2]``.
 
     Symmetric by construction (Newton's third law); coincident robots exert no force (no direction).
+    ``pairs``: the touching robots from the pair matrix or, for large swarms, a neighbour list
+    (:mod:`lamarl.sim.neighbours`; ``"auto"`` chooses by size).
     """
-    diff = pos.unsqueeze(2) - pos.unsqueeze(1)  # [E, N, N, 2], p_i - p_j
-    dist = torch.linalg.vector_norm(diff, dim=-1)
-    overlap = (2.0 * cfg.body_radius - dist).clamp_min(0.0)
+    contact = 2.0 * cfg.body_radius
+    if use_list(pos.shape[1], pairs):
+        ids, dist = within_radius(pos, contact, cfg.arena_half)
+        diff = pos.unsqueeze(2) - pair_values(pos, ids)  # [E, N, K, 2], p_i - p_j
+    else:
+        diff = pos.unsqueeze(2) - pos.unsqueeze(1)  # [E, N, N, 2], p_i - p_j
+        dist = torch.linalg.vector_norm(diff, dim=-1)
+    overlap = (contact - dist).clamp_min(0.0)
     scale = torch.where(dist > 0, cfg.k_contact * overlap / dist.clamp_min(1e-12), torch.zeros_like(dist))
     return (scale.unsqueeze(-1) * diff).sum(2)
 
@@ -50,9 +59,9 @@ def wall_forces(pos: torch.Tensor, vel: torch.Tensor, cfg: PhysicsConfig) -> tor
 
 
 def integrate(
-    pos: torch.Tensor, vel: torch.Tensor, action: torch.Tensor, cfg: PhysicsConfig
+    pos: torch.Tensor, vel: torch.Tensor, action: torch.Tensor, cfg: PhysicsConfig, pairs: str = "auto"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One semi-implicit Euler step under active force ``action`` [E, N, 2] (newtons)."""
-    force = action + contact_forces(pos, cfg) + wall_forces(pos, vel, cfg)
+    force = action + contact_forces(pos, cfg, pairs) + wall_forces(pos, vel, cfg)
     vel = (vel + force / cfg.mass * cfg.dt).clamp(-cfg.v_max, cfg.v_max)
     return pos + vel * cfg.dt, vel

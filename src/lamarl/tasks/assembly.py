@@ -56,6 +56,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
+from lamarl.sim.neighbours import use_list, within_radius
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
 from lamarl.tasks.sensing import CellLattice, SensingRule, random_keys, sense_dense, sense_grid, to_world
@@ -193,7 +194,9 @@ class AssemblyTask:
     lattice around each robot, or ``"dense"``, every robot against every cell. Both give the same
     numbers. ``"auto"`` (the default) is grid where grid is faster (shapes of more than four windows of
     cells: larger swarms than the default 30 robots). Grid cannot serve cells set by :meth:`set_cells` or
-    ``r_avoid > r_sense``; those are sensed densely.
+    ``r_avoid > r_sense``; those are sensed densely. ``pairs`` picks how robot pairs are found
+    (:mod:`lamarl.sim.neighbours`): ``"dense"``, the pair matrix, or ``"list"``, a neighbour list of the
+    robots within ``max(r_sense, 2 r_avoid)``; ``"auto"`` (the default) lists from 400 robots on.
     """
 
     def __init__(
@@ -203,6 +206,7 @@ class AssemblyTask:
         device: str | torch.device = "cpu",
         reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
         sensing: Literal["auto", "grid", "dense"] = "auto",
+        pairs: Literal["auto", "dense", "list"] = "auto",
     ) -> None:
         self.config = config or AssemblyConfig()
         if n_envs < 1:
@@ -234,6 +238,9 @@ class AssemblyTask:
         )
         if sensing not in ("auto", "grid", "dense"):
             raise ConfigError(f"sensing must be 'auto', 'grid' or 'dense', got {sensing!r}")
+        if pairs not in ("auto", "dense", "list"):
+            raise ConfigError(f"pairs must be 'auto', 'dense' or 'list', got {pairs!r}")
+        self.pairs = "list" if use_list(cfg.n_robots, pairs) else "dense"
         self.lattice = (
             CellLattice(self.regions, cfg.r_sense, cfg.r_avoid, self.device)
             if sensing != "dense" and cfg.r_avoid <= cfg.r_sense
@@ -396,20 +403,23 @@ class AssemblyTask:
         """Perceive again in the envs of ``env_index`` (all: None); the others keep their perception (and
         their random cell subsets) untouched."""
         fresh = self.perceive()
+        # robot pairs are a function of the positions alone (a list's width changes with them): taken whole
+        whole = ("pair_dist", "pair_ids", "pair_reach")
+        merge = [f.name for f in fields(Perception) if f.name not in whole]
         same_slots = self.perception is not None and all(
-            getattr(fresh, f.name).shape == getattr(self.perception, f.name).shape for f in fields(Perception)
+            getattr(fresh, name).shape == getattr(self.perception, name).shape for name in merge
         )
         if env_index is None or not same_slots:  # all envs; also when set_cells changed the cell slots
             self.perception = fresh
             return
         idx = _as_index(env_index, self.n_envs, self.device)
-        merged = {}
-        for f in fields(Perception):
-            kept = getattr(self.perception, f.name)
+        merged = {name: getattr(fresh, name) for name in whole}
+        for name in merge:
+            kept = getattr(self.perception, name)
             if 0 in kept.stride():  # a broadcast view (dense sensing's cell ids): materialise it to write rows
                 kept = kept.contiguous()
-            kept[idx] = getattr(fresh, f.name)[idx]
-            merged[f.name] = kept
+            kept[idx] = getattr(fresh, name)[idx]
+            merged[name] = kept
         self.perception = Perception(**merged)
 
     def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
@@ -428,7 +438,7 @@ class AssemblyTask:
             if switch.numel():
                 nxt = (self.shape_index[switch] + 1) % len(self.regions)
                 self._place_target(nxt, self.rotation[switch], self.offset[switch], switch)
-        self.pos, self.vel = integrate(self.pos, self.vel, action, self.config.physics)
+        self.pos, self.vel = integrate(self.pos, self.vel, action, self.config.physics, self.pairs)
         self.elapsed += 1
         self.perception = self.perceive()
         reward = (
@@ -458,12 +468,20 @@ class AssemblyTask:
         """Neighbours, target cell, occupancy and listed cells for the current state."""
         cfg = self.config
         pos, E, N = self.pos, self.n_envs, cfg.n_robots
-        pair = torch.cdist(pos, pos)
-        eye = torch.eye(N, dtype=torch.bool, device=self.device)
-        pair = pair.masked_fill(eye, math.inf)
-        k = min(cfg.n_hn, N - 1)
+        if self.pairs == "list":  # every robot within the widest pair rule, nearest first
+            reach = max(cfg.r_sense, 2.0 * cfg.r_avoid)
+            pair_ids, pair = within_radius(pos, reach, cfg.physics.arena_half)
+        else:
+            reach = math.inf
+            pair_ids, pair = None, torch.cdist(pos, pos)
+            eye = torch.eye(N, dtype=torch.bool, device=self.device)
+            pair = pair.masked_fill(eye, math.inf)
+        k = min(cfg.n_hn, N - 1, pair.shape[-1])
         if k > 0:
-            near_d, near_id = torch.topk(pair, k, dim=-1, largest=False)
+            if pair_ids is None:
+                near_d, near_id = torch.topk(pair, k, dim=-1, largest=False)
+            else:  # the list is sorted already
+                near_d, near_id = pair[..., :k], pair_ids[..., :k].clamp_min(0)
             nmask = near_d < cfg.r_sense
         else:
             near_id = torch.zeros(E, N, 0, dtype=torch.long, device=self.device)
@@ -475,6 +493,10 @@ class AssemblyTask:
         neighbor_ids = torch.where(nmask, near_id, torch.full_like(near_id, -1))
         collide_pairs = pair < 2.0 * cfg.r_avoid
         collisions = collide_pairs.any(-1)
+        if pair_ids is None:
+            n_collision_pairs = torch.triu(collide_pairs, diagonal=1).sum((1, 2))
+        else:  # each pair is listed by both robots
+            n_collision_pairs = collide_pairs.sum((1, 2)) // 2
 
         keys = random_keys(self.generator, E, self.cells.shape[1], self.device) if cfg.obs_layout == "paper" else None
         rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc)
@@ -493,6 +515,8 @@ class AssemblyTask:
             neighbor_ids=neighbor_ids,
             neighbor_mask=nmask,
             pair_dist=pair,
+            pair_ids=pair_ids,
+            pair_reach=torch.tensor(reach, device=self.device),
             target_cell=target_cell,
             target_cell_id=cells.target_id,
             in_region=cells.in_region,
@@ -504,7 +528,7 @@ class AssemblyTask:
             free_cell_mask=cells.free_mask,
             free_cell_pos=free_pos,
             collisions=collisions,
-            n_collision_pairs=torch.triu(collide_pairs, diagonal=1).sum((1, 2)),
+            n_collision_pairs=n_collision_pairs,
             cell_window_ids=cells.window_ids,
             cell_window_dist=cells.window_dist,
         )

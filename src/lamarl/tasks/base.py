@@ -48,7 +48,12 @@ class Perception:
 
     neighbor_ids: torch.Tensor  # [E, N, K] long, nearest first, -1 padded
     neighbor_mask: torch.Tensor  # [E, N, K] bool
-    pair_dist: torch.Tensor  # [E, N, N] robot-robot distances (m, inf on the diagonal)
+    # robot pairs, P slots per robot: the pair matrix (pair_ids None, P = N, slot j is robot j, inf on the
+    # diagonal) or, for large swarms, a neighbour list holding every robot within max(r_sense, 2 r_avoid)
+    # (lamarl.sim.neighbours; ids nearest first, -1 and inf for a slot without a robot)
+    pair_dist: torch.Tensor  # [E, N, P] robot-robot distances (m)
+    pair_ids: torch.Tensor | None  # [E, N, P] long, or None for the pair matrix
+    pair_reach: torch.Tensor  # [] m: every robot this close is among the pairs (inf for the pair matrix)
     target_cell: torch.Tensor  # [E, N, 2] world position of the nearest cell (m)
     target_cell_id: torch.Tensor  # [E, N] long, that cell
     in_region: torch.Tensor  # [E, N] bool, nearest cell within half a cell diagonal

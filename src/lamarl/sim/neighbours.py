@@ -1,0 +1,86 @@
+"""Robot-robot neighbour lists from a cell list, so that a large swarm never forms ``[E, N, N]`` tensors.
+
+Every robot-robot term (contacts, the nearest neighbours of the observation, collisions, Mean-shift's
+avoidance and consensus) looks only at robots within a radius. At N = 1000 the pair matrix is a million
+entries per env, which is most of a step. A cell list finds the same neighbours at a cost linear in N.
+Robots are bucketed into square cells of side >= the radius. Each robot tests the robots of its 3 x 3
+block of cells.
+
+The list is exact: it holds every robot within the radius, whatever the density. Its width K is the
+largest neighbour count of the step. Distances use the explicit formula ``sqrt(dx^2 + dy^2)``. The pair
+matrix of small swarms (``torch.cdist``) may differ from it in the last bits.
+"""
+
+from __future__ import annotations
+
+import torch
+
+# below this many robots the dense pair matrix is cheaper (equal at 300 robots, the list 2.4x faster at 1000: benchmarks/bench_sim.py --sections scaling)
+LIST_MIN_ROBOTS = 400
+
+
+def use_list(n_robots: int, mode: str = "auto") -> bool:
+    """Whether robot pairs come from a neighbour list (``"list"``), the pair matrix (``"dense"``) or by size."""
+    if mode not in ("auto", "dense", "list"):
+        raise ValueError(f"pairs must be auto, dense or list, got {mode!r}")
+    return mode == "list" or (mode == "auto" and n_robots >= LIST_MIN_ROBOTS)
+
+
+def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every other robot within ``radius`` (m, inclusive) of each robot, nearest first.
+
+    ``pos`` ``[E, N, 2]``; robots are expected inside ``[-extent, extent]^2``. A robot outside it still
+    gets correct neighbours: the outermost cells take it. Returns ``ids`` ``[E, N, K]`` (long, -1
+    padded) and ``dist`` ``[E, N, K]`` (m, inf padded), with K >= 1.
+    """
+    E, N, _ = pos.shape
+    dev = pos.device
+    # cells per axis, each a little wider than the radius: float32 rounding of a cell index can then never
+    # put two robots within the radius two cells apart
+    G = max(1, int(2.0 * extent / (1.001 * radius + 1e-6)))
+    side = 2.0 * extent / G
+    cell = ((pos + extent) / side).floor().long().clamp_(0, G - 1)  # [E, N, 2]
+    env = torch.arange(E, device=dev).view(E, 1)
+    flat = (env * G + cell[..., 0]) * G + cell[..., 1]  # [E, N] cell id over all envs
+    order = torch.argsort(flat.reshape(-1))  # robots grouped by cell
+    sorted_cells = flat.reshape(-1)[order]
+    M = int(torch.unique_consecutive(sorted_cells, return_counts=True)[1].max())  # the fullest cell
+    # memory in N, not in the number of cells: each block cell's robots are found by binary search
+    step = torch.tensor([-1, 0, 1], device=dev)
+    block = torch.stack(torch.meshgrid(step, step, indexing="ij"), -1).reshape(9, 2)
+    nb = cell.unsqueeze(2) + block  # [E, N, 9, 2] the 3 x 3 block
+    inside = ((nb >= 0) & (nb < G)).all(-1)
+    nb = nb.clamp(0, G - 1)
+    nb_flat = (env.unsqueeze(-1) * G + nb[..., 0]) * G + nb[..., 1]  # [E, N, 9]
+    start = torch.searchsorted(sorted_cells, nb_flat.reshape(-1)).view(E, N, 9)
+    n_in = (torch.searchsorted(sorted_cells, nb_flat.reshape(-1), right=True).view(E, N, 9) - start) * inside
+    rank = torch.arange(M, device=dev)
+    slot = (start.unsqueeze(-1) + rank).reshape(E, N, 9 * M)
+    ok = (rank < n_in.unsqueeze(-1)).reshape(E, N, 9 * M)
+    cand = order[slot.clamp_max(E * N - 1)] - (env * N).unsqueeze(-1)  # [E, N, 9M] robot ids in the env
+    cand = torch.where(ok, cand, torch.zeros_like(cand))
+    other = torch.gather(pos, 1, cand.reshape(E, -1, 1).expand(-1, -1, 2)).reshape(E, N, 9 * M, 2)
+    delta = other - pos.unsqueeze(2)
+    dist = torch.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
+    self_id = torch.arange(N, device=dev).view(1, N, 1)
+    ok &= (cand != self_id) & (dist <= radius)
+    dist = torch.where(ok, dist, torch.full_like(dist, float("inf")))
+    K = max(1, int(ok.sum(-1).max()))
+    dist, pick = torch.topk(dist, K, dim=-1, largest=False)  # nearest first, the padding last
+    ids = torch.where(torch.isfinite(dist), torch.gather(cand, -1, pick), torch.full_like(pick, -1))
+    return ids, dist
+
+
+def pair_values(values: torch.Tensor, ids: torch.Tensor | None) -> torch.Tensor:
+    """``values`` ``[E, N, D]`` of each robot's pair partners: ``[E, N, P, D]``.
+
+    ``ids`` None means the pair matrix: partner j of every robot is robot j (P = N, a view, no copy).
+    Otherwise ``ids`` ``[E, N, K]`` from :func:`within_radius`; padded slots hold robot 0's values
+    (their distance is inf, which every term masks).
+    """
+    E, N, D = values.shape
+    if ids is None:
+        return values.unsqueeze(1).expand(E, N, N, D)
+    K = ids.shape[-1]
+    rows = ids.clamp_min(0).reshape(E, N * K, 1).expand(-1, -1, D)
+    return torch.gather(values, 1, rows).reshape(E, N, K, D)

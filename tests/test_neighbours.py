@@ -1,0 +1,160 @@
+"""Neighbour lists (lamarl.sim.neighbours) against the pair matrix they replace for large swarms."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from lamarl.controllers import MeanShiftController
+from lamarl.evaluate import boundary_cells, collision_places
+from lamarl.sim.neighbours import pair_values, use_list, within_radius
+from lamarl.sim.physics import PhysicsConfig, contact_forces
+from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
+
+
+def brute_force(pos: torch.Tensor, radius: float) -> list[list[set[int]]]:
+    """Every j != i with the same distance formula, robot by robot."""
+    E, N, _ = pos.shape
+    out = []
+    for e in range(E):
+        delta = pos[e].unsqueeze(0) - pos[e].unsqueeze(1)  # [i, j] = p_j - p_i
+        d = torch.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
+        d.fill_diagonal_(float("inf"))
+        out.append([set(torch.nonzero(d[i] <= radius).flatten().tolist()) for i in range(N)])
+    return out
+
+
+def random_swarm(E: int, N: int, extent: float, seed: int) -> torch.Tensor:
+    """Uniform robots plus a tight clump (many per cell), a few just outside the extent."""
+    g = torch.Generator().manual_seed(seed)
+    pos = (torch.rand(E, N, 2, generator=g) * 2 - 1) * extent
+    pos[:, : N // 4] = torch.randn(E, N // 4, 2, generator=g) * 0.05 + 0.3  # a clump
+    pos[:, -3:] = torch.tensor([[extent + 0.02, 0.0], [-extent - 0.03, extent + 0.01], [0.0, -extent - 0.2]])
+    return pos
+
+
+@pytest.mark.parametrize("radius", [0.07, 0.4, 1.3])
+def test_the_list_holds_exactly_the_robots_within_the_radius_nearest_first(radius):
+    pos = random_swarm(3, 200, 2.4, seed=int(radius * 100))
+    ids, dist = within_radius(pos, radius, 2.4)
+    truth = brute_force(pos, radius)
+    for e in range(3):
+        for i in range(200):
+            listed = ids[e, i][ids[e, i] >= 0].tolist()
+            assert len(listed) == len(set(listed)) and set(listed) == truth[e][i], (e, i)
+    assert bool((dist[..., 1:] >= dist[..., :-1]).all())  # sorted, padding (inf) last
+    assert bool(torch.isinf(dist[ids < 0]).all()) and bool(torch.isfinite(dist[ids >= 0]).all())
+    assert ids.shape[-1] == max(len(s) for env in truth for s in env)  # as wide as the fullest robot needs
+
+
+def test_a_lonely_robot_gets_an_empty_list_and_values_follow_the_ids():
+    pos = torch.tensor([[[0.0, 0.0], [0.1, 0.0], [2.0, 2.0]]])
+    ids, dist = within_radius(pos, 0.4, 2.4)
+    assert ids.tolist() == [[[1], [0], [-1]]]
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 2.0], [3.0, 3.0]]])
+    assert pair_values(vel, ids)[0, :2, 0].tolist() == [[0.0, 2.0], [1.0, 0.0]]
+    assert pair_values(vel, None).shape == (1, 3, 3, 2)
+
+
+def test_the_size_rule_and_its_error():
+    assert not use_list(30) and use_list(1000) and use_list(30, "list") and not use_list(1000, "dense")
+    with pytest.raises(ValueError, match="pairs must be"):
+        use_list(30, "sparse")
+
+
+def test_contact_forces_from_the_list_equal_the_pair_matrix():
+    cfg = PhysicsConfig()
+    pos = random_swarm(2, 300, 2.4, seed=1)
+    pos[:, 5] = pos[:, 6]  # coincident robots: no direction, no force
+    dense, listed = contact_forces(pos, cfg, "dense"), contact_forces(pos, cfg, "list")
+    assert dense.abs().max() > 1.0  # the clump overlaps
+    torch.testing.assert_close(listed, dense, atol=1e-5, rtol=1e-5)
+
+
+def task_pair(seed: int, steps: int) -> tuple[AssemblyTask, AssemblyTask]:
+    """The same 300-robot state under both pair rules, after a few Mean-shift steps (contacts, clumps)."""
+    cfg = AssemblyConfig(n_robots=300, shapes=("R",), obs_layout="official", max_steps=None)
+    dense = AssemblyTask(cfg, pairs="dense")
+    dense.reset(seed=seed)
+    ms = MeanShiftController()
+    for _ in range(steps):
+        dense.step(ms(dense))
+    listed = AssemblyTask(cfg, pairs="list")
+    listed.reset(seed=seed)
+    listed.set_target(dense.shape_index, dense.rotation, dense.offset)
+    listed.pos, listed.vel = dense.pos.clone(), dense.vel.clone()
+    listed.perception = listed.perceive()
+    return dense, listed
+
+
+def near_threshold(task: AssemblyTask, radius: float, tol: float = 1e-5) -> int:
+    """Pairs whose distance is within ``tol`` of ``radius``: the two distance formulas may split them."""
+    d = task.perception.pair_dist
+    return int(((d - radius).abs() < tol).sum())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed,steps", [(0, 0), (1, 60)])
+def test_a_large_swarm_perceives_and_acts_the_same_from_the_list(seed, steps):
+    dense, listed = task_pair(seed, steps)
+    assert dense.pairs == "dense" and listed.pairs == "list"
+    pd, pl = dense.perception, listed.perception
+    cfg = dense.config
+    slack = near_threshold(dense, 2 * cfg.r_avoid) + near_threshold(dense, cfg.r_sense)
+    assert int((pd.neighbor_ids != pl.neighbor_ids).any(-1).sum()) <= 2 * slack  # ties and thresholds aside
+    assert abs(int(pd.n_collision_pairs) - int(pl.n_collision_pairs)) <= slack
+    assert int(pd.n_collision_pairs) > 0 or steps == 0
+    torch.testing.assert_close(listed.observation(), dense.observation(), atol=1e-5, rtol=1e-5)
+    ms = MeanShiftController()
+    if slack == 0:  # Mean-shift's force sums over the same partners
+        # the pair matrix comes from torch.cdist, whose |a|^2 + |b|^2 - 2ab form is off by ~1e-4 relative
+        # for robots 5 cm apart at 2 m from the origin; the list's explicit formula is not
+        a_list, a_dense = ms(listed), ms(dense)
+        torch.testing.assert_close(a_list, a_dense, atol=1e-2, rtol=0)
+        assert float((a_list - a_dense).abs().median()) < 1e-4
+        rim = boundary_cells(dense.cells, dense.cell_valid, dense.l_cell)
+        assert torch.equal(collision_places(listed.state, rim), collision_places(dense.state, rim))
+    for task in (dense, listed):
+        task.step(torch.zeros(1, 300, 2))
+    torch.testing.assert_close(listed.pos, dense.pos, atol=1e-5, rtol=1e-5)
+
+
+def test_a_partial_reset_keeps_the_list_whole():
+    cfg = AssemblyConfig(n_robots=200, shapes=("R", "L"), max_steps=None)
+    task = AssemblyTask(cfg, n_envs=2, pairs="list")
+    task.reset(seed=0)
+    task.reset(env_index=[1])
+    fresh = task.perceive()
+    assert torch.equal(task.perception.pair_ids, fresh.pair_ids)
+    assert torch.equal(task.perception.pair_dist, fresh.pair_dist)
+
+
+@pytest.mark.parametrize("extent,radius", [(12.0, 0.4), (16.8, 0.07), (3.0, 0.3), (2.4, 0.4)])
+def test_robots_on_cell_boundaries_at_the_radius_are_found(extent, radius):
+    """Cell sides dividing the arena exactly (the default arena at 750 or 1470 robots) and pairs just
+    within the radius across a boundary: rounding of a cell index must not hide them."""
+    g = torch.Generator().manual_seed(3)
+    n = 400
+    k = torch.randint(0, int(2 * extent / radius), (1, n, 2), generator=g).float()
+    jitter = (torch.rand(1, n, 2, generator=g) - 0.5) * 4e-6
+    pos = -extent + k * radius + jitter
+    pos[0, n // 2 :] = pos[0, : n // 2] + torch.tensor([radius * (1 - 1e-6), 0.0])  # partners just within
+    ids, _ = within_radius(pos, radius, extent)
+    truth = brute_force(pos, radius)
+    missed = sum(len(truth[0][i] - set(ids[0, i].tolist())) for i in range(n))
+    assert missed == 0 and sum(len(s) for s in truth[0]) >= n // 2
+
+
+@pytest.mark.slow
+def test_a_controller_reaching_past_the_list_falls_back_to_every_pair():
+    """Mean-shift's avoidance distance (2 x its equality r_avoid, 0.26 m) exceeds a 0.25 m sensing radius,
+    the list's reach there: it must still see every robot it avoids."""
+    cfg = AssemblyConfig(n_robots=400, shapes=("R",), r_sense=0.25, obs_layout="official", max_steps=None)
+    dense, listed = AssemblyTask(cfg, pairs="dense"), AssemblyTask(cfg, pairs="list")
+    dense.reset(seed=2)
+    listed.reset(seed=2)
+    assert float(listed.perception.pair_reach) == 0.25 and torch.isinf(dense.perception.pair_reach)
+    ms = MeanShiftController()
+    a_dense, a_list = ms(dense), ms(listed)
+    torch.testing.assert_close(a_list, a_dense, atol=1e-2, rtol=0)  # cdist's rounding, as above
+    assert float((a_list - a_dense).abs().median()) < 1e-4
