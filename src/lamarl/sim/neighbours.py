@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import torch
 
-# below this many robots the dense pair matrix is cheaper (equal at 300 robots, the list 2.4x faster at 1000: benchmarks/bench_sim.py --sections scaling)
-LIST_MIN_ROBOTS = 400
+# below this many robots the pair matrix is cheaper; the list makes Mean-shift's closed loop in one env
+# 1.3x faster at 300 robots and 2.5x at 1000 (docs/benchmarks.md)
+LIST_MIN_ROBOTS = 300
 
 
 def use_list(n_robots: int, mode: str = "auto") -> bool:

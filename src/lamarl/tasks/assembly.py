@@ -196,7 +196,7 @@ class AssemblyTask:
     cells: larger swarms than the default 30 robots). Grid cannot serve cells set by :meth:`set_cells` or
     ``r_avoid > r_sense``; those are sensed densely. ``pairs`` picks how robot pairs are found
     (:mod:`lamarl.sim.neighbours`): ``"dense"``, the pair matrix, or ``"list"``, a neighbour list of the
-    robots within ``max(r_sense, 2 r_avoid)``; ``"auto"`` (the default) lists from 400 robots on.
+    robots within ``max(r_sense, 2 r_avoid)``; ``"auto"`` (the default) lists from 300 robots on.
     """
 
     def __init__(
