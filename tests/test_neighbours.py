@@ -153,7 +153,7 @@ def test_a_controller_reaching_past_the_list_falls_back_to_every_pair():
     dense, listed = AssemblyTask(cfg, pairs="dense"), AssemblyTask(cfg, pairs="list")
     dense.reset(seed=2)
     listed.reset(seed=2)
-    assert float(listed.perception.pair_reach) == 0.25 and torch.isinf(dense.perception.pair_reach)
+    assert listed.perception.pair_reach.tolist() == [0.25] and torch.isinf(dense.perception.pair_reach).all()
     ms = MeanShiftController()
     a_dense, a_list = ms(dense), ms(listed)
     torch.testing.assert_close(a_list, a_dense, atol=1e-2, rtol=0)  # cdist's rounding, as above

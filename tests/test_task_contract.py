@@ -27,6 +27,10 @@ TASKS = {
     "assembly-official": lambda: AssemblyTask(
         AssemblyConfig(shapes=("R", "plus"), max_steps=4, obs_layout="official"), n_envs=E
     ),
+    # a large swarm's robot pairs (a neighbour list) and grid sensing, at a size a test affords
+    "assembly-list": lambda: AssemblyTask(
+        AssemblyConfig(shapes=("R", "plus"), max_steps=4), n_envs=E, pairs="list", sensing="grid"
+    ),
 }
 
 
@@ -77,8 +81,9 @@ def task(factory) -> Task:
 def _tensors(state: StateView) -> dict[str, torch.Tensor]:
     """Every tensor a view exposes, its perception's included."""
     out = {f.name: getattr(state, f.name) for f in dataclasses.fields(state) if torch.is_tensor(getattr(state, f.name))}
-    out.update({f"perception.{f.name}": getattr(state.perception, f.name) for f in dataclasses.fields(Perception)})
-    return out
+    p = state.perception
+    out.update({f"perception.{f.name}": getattr(p, f.name) for f in dataclasses.fields(Perception)})
+    return {k: v for k, v in out.items() if v is not None}  # pair_ids: None for the pair matrix
 
 
 def _clone(state: StateView) -> dict[str, torch.Tensor]:

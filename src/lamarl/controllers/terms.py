@@ -35,7 +35,7 @@ def pairs_within(state: StateView, radius: float) -> tuple[torch.Tensor | None, 
     """The perception's robot pairs ``(ids, dist)`` when they hold every robot within ``radius`` (m);
     else the pair matrix (ids None, inf on the diagonal), for a controller reaching past the task's list."""
     p = state.perception
-    if float(p.pair_reach) >= radius:
+    if float(p.pair_reach.min()) >= radius:
         return p.pair_ids, p.pair_dist
     pos = state.position
     eye = torch.eye(pos.shape[1], dtype=torch.bool, device=pos.device)

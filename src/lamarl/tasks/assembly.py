@@ -516,7 +516,7 @@ class AssemblyTask:
             neighbor_mask=nmask,
             pair_dist=pair,
             pair_ids=pair_ids,
-            pair_reach=torch.tensor(reach, device=self.device),
+            pair_reach=torch.full((E,), reach, device=self.device),
             target_cell=target_cell,
             target_cell_id=cells.target_id,
             in_region=cells.in_region,

@@ -53,7 +53,7 @@ class Perception:
     # (lamarl.sim.neighbours; ids nearest first, -1 and inf for a slot without a robot)
     pair_dist: torch.Tensor  # [E, N, P] robot-robot distances (m)
     pair_ids: torch.Tensor | None  # [E, N, P] long, or None for the pair matrix
-    pair_reach: torch.Tensor  # [] m: every robot this close is among the pairs (inf for the pair matrix)
+    pair_reach: torch.Tensor  # [E] m: every robot this close is among the pairs (inf for the pair matrix)
     target_cell: torch.Tensor  # [E, N, 2] world position of the nearest cell (m)
     target_cell_id: torch.Tensor  # [E, N] long, that cell
     in_region: torch.Tensor  # [E, N] bool, nearest cell within half a cell diagonal
