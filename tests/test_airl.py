@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from lamarl.cli import app
 from lamarl.errors import ConfigError
-from lamarl.learn.airl import UNIFORM_LOG_PI, Discriminator, gaussian_log_pi
+from lamarl.learn.airl import Discriminator, gaussian_log_pi, uniform_log_pi
 from lamarl.learn.buffer import Batch
 from lamarl.learn.config import TrainConfig
 from lamarl.learn.experts import ExpertData, ExpertDataError, collect_experts, expert_spec
@@ -38,7 +38,8 @@ def test_gaussian_log_pi_is_the_normal_density():
     expected = np.log(np.exp(-(0.3**2 + 0.4**2) / (2 * sigma**2)) / (2 * np.pi * sigma**2))
     assert gaussian_log_pi(noise, sigma).item() == pytest.approx(expected, rel=1e-6)
     assert gaussian_log_pi(noise, 0.0).item() == 0.0
-    assert UNIFORM_LOG_PI == pytest.approx(np.log(0.25))
+    assert uniform_log_pi() == pytest.approx(np.log(0.25))
+    assert uniform_log_pi(0.5) == pytest.approx(0.0)  # uniform on [-0.5, 0.5]^2: density 1
 
 
 def test_discriminator_separates_expert_from_random_data():
@@ -49,14 +50,14 @@ def test_discriminator_separates_expert_from_random_data():
         obs = torch.randn(256, OBS, generator=g)
         random_act = torch.rand(256, 2, generator=g) * 2 - 1
         disc.update(
-            transitions(obs, random_act, torch.full((256,), UNIFORM_LOG_PI)),
+            transitions(obs, random_act, torch.full((256,), uniform_log_pi())),
             transitions(obs, expert_action(obs), torch.zeros(256)),
         )
     obs = torch.randn(2000, OBS, generator=g)
     random_act = torch.rand(2000, 2, generator=g) * 2 - 1
     with torch.no_grad():
         expert_logit = disc.logit(*transitions(obs, expert_action(obs), torch.zeros(2000)))
-        random_logit = disc.logit(*transitions(obs, random_act, torch.full((2000,), UNIFORM_LOG_PI)))
+        random_logit = disc.logit(*transitions(obs, random_act, torch.full((2000,), uniform_log_pi())))
     accuracy = ((expert_logit > 0).float().mean() + (random_logit < 0).float().mean()) / 2
     assert accuracy > 0.9
 

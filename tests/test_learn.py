@@ -108,6 +108,24 @@ def test_training_is_deterministic(tmp_path):
         assert (tmp_path / "a" / name).is_file()
 
 
+def test_action_scale_bounds_exploration_and_the_policy_file(tmp_path):
+    """A smaller actor range (a study factor) holds for the explored actions, the buffer and the saved
+    policy; a range beyond the task's force is refused."""
+    trainer = Trainer(tiny(action_scale=0.4), tmp_path / "s")
+    obs, _ = trainer.task.reset(seed=0)
+    for _ in range(20):
+        act, _ = trainer._explore(obs, 0.9)
+        assert act.abs().max() <= 0.4 and act.abs().max() > 0.3  # noise saturates at the bound
+    trainer.run()
+    actor, header = load_policy_file(tmp_path / "s" / "policy.pt")
+    assert header["action_scale"] == 0.4 and actor.scale == 0.4
+    wild = actor(torch.randn(64, actor.obs_dim) * 100)
+    assert wild.abs().max() <= 0.4 + 1e-6
+    assert wild.abs().max() > 0.39
+    with pytest.raises(ValueError, match="action_scale"):
+        TrainConfig(action_scale=1.5)
+
+
 class NaNRewardBundle:
     """Stands for a bundle whose reward went NaN at run time."""
 

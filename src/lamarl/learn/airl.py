@@ -26,8 +26,10 @@ from torch import nn
 
 from lamarl.learn.networks import mlp
 
-#: log-density of one uniform random action in [-1, 1]^2
-UNIFORM_LOG_PI = -2.0 * math.log(2.0)
+
+def uniform_log_pi(scale: float = 1.0) -> float:
+    """Log-density of one uniform random action in [-scale, scale]^2 (the epsilon-random swarm's)."""
+    return -2.0 * math.log(2.0 * scale)
 
 
 def gaussian_log_pi(noise: torch.Tensor, sigma: float) -> torch.Tensor:

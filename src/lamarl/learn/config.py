@@ -47,6 +47,15 @@ class TrainConfig(BaseModel):
     batch_size: int = setting(512, "rows per gradient step", paper=512, authors=512, ge=1)
     hidden: int = setting(180, "units per hidden layer of actor and critic", paper=180, authors=180, ge=1)
     layers: int = setting(3, "hidden layers of actor and critic", paper=3, authors=3, ge=1)
+    action_scale: float = setting(
+        1.0,
+        "the actor's output range [-s, s] in N (tanh x s; exploration stays inside it); 1: the task's whole "
+        "force range, as in the paper and the authors' code",
+        paper=1.0,
+        authors=1.0,
+        gt=0,
+        le=1,
+    )
     lr_actor: float = setting(1e-4, "actor learning rate (Adam)", paper=1e-4, authors=1e-4, gt=0)
     lr_critic: float = setting(1e-3, "critic learning rate (Adam)", paper=1e-3, authors=1e-3, gt=0)
     gamma: float = setting(

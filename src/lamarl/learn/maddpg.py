@@ -43,6 +43,7 @@ class MADDPG:
         *,
         hidden: int = 180,
         layers: int = 3,
+        action_scale: float = 1.0,
         lr_actor: float = 1e-4,
         lr_critic: float = 1e-3,
         gamma: float = 0.99,
@@ -53,7 +54,7 @@ class MADDPG:
         device: str | torch.device = "cpu",
     ) -> None:
         self.device = torch.device(device)
-        self.actor = Actor(obs_dim, act_dim, hidden, layers).to(self.device)
+        self.actor = Actor(obs_dim, act_dim, hidden, layers, action_scale).to(self.device)
         self.critic = Critic(obs_dim, act_dim, hidden, layers).to(self.device)
         self.target_actor = copy.deepcopy(self.actor)
         self.target_critic = copy.deepcopy(self.critic)

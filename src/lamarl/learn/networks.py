@@ -18,15 +18,22 @@ def mlp(n_in: int, n_out: int, hidden: int = 180, layers: int = 3) -> nn.Sequent
 
 
 class Actor(nn.Module):
-    """Shared decentralised policy ``mu(o_i) -> a_i`` in [-1, 1]^2 (one network for every robot)."""
+    """Shared decentralised policy ``mu(o_i) -> a_i`` in [-scale, scale]^2 (one network for every robot).
 
-    def __init__(self, obs_dim: int, act_dim: int = 2, hidden: int = 180, layers: int = 3) -> None:
+    ``scale`` (default 1: the task's whole [-1, 1] N force range, as in the paper) multiplies the tanh; it is
+    a setting, not a weight, so a policy file carries it in its header."""
+
+    def __init__(
+        self, obs_dim: int, act_dim: int = 2, hidden: int = 180, layers: int = 3, scale: float = 1.0
+    ) -> None:
         super().__init__()
-        self.obs_dim, self.act_dim = obs_dim, act_dim
+        if not 0 < scale <= 1:
+            raise ValueError(f"the actor's output scale must be in (0, 1], got {scale}")
+        self.obs_dim, self.act_dim, self.scale = obs_dim, act_dim, float(scale)
         self.net = mlp(obs_dim, act_dim, hidden, layers)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs))
+        return self.scale * torch.tanh(self.net(obs))
 
 
 class Critic(nn.Module):

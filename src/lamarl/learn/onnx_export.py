@@ -38,6 +38,7 @@ def export_onnx(policy_ref: str, out: str | Path, *, check_robots: tuple[int, ..
     metadata.update(
         obs_dim=actor.obs_dim,
         act_dim=actor.act_dim,
+        action_scale=actor.scale,
         dt=task["physics"]["dt"],
         lamarl_version=__version__,
         source=str(policy_ref),

@@ -45,7 +45,7 @@ def atomic_torch_save(obj, path: Path) -> None:
 
 def save_policy(path: str | Path, actor: Actor, meta: dict) -> Path:
     path = Path(path)
-    header = {"obs_dim": actor.obs_dim, "act_dim": actor.act_dim, **meta}
+    header = {"obs_dim": actor.obs_dim, "act_dim": actor.act_dim, "action_scale": actor.scale, **meta}
     atomic_torch_save({"header": json.dumps(header), "actor": actor.state_dict()}, path)
     return path
 
@@ -57,7 +57,13 @@ def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
         header = json.loads(data["header"])
-        actor = Actor(header["obs_dim"], header["act_dim"], header.get("hidden", 180), header.get("layers", 3))
+        actor = Actor(
+            header["obs_dim"],
+            header["act_dim"],
+            header.get("hidden", 180),
+            header.get("layers", 3),
+            header.get("action_scale", 1.0),
+        )
         actor.load_state_dict(data["actor"])
     except PolicyError:
         raise

@@ -26,7 +26,7 @@ import torch
 
 from lamarl.device import resolve_device
 from lamarl.errors import ConfigError, LamarlError
-from lamarl.learn.airl import UNIFORM_LOG_PI, gaussian_log_pi
+from lamarl.learn.airl import gaussian_log_pi, uniform_log_pi
 from lamarl.learn.buffer import ReplayBuffer
 from lamarl.learn.checkpoints import Checkpointer
 from lamarl.learn.config import TrainConfig, alpha_at, noise_at
@@ -86,6 +86,7 @@ class Trainer:
             2,
             hidden=cfg.hidden,
             layers=cfg.layers,
+            action_scale=cfg.action_scale,
             lr_actor=cfg.lr_actor,
             lr_critic=cfg.lr_critic,
             gamma=cfg.gamma,
@@ -200,19 +201,20 @@ class Trainer:
         return {"reward_mean": total_reward / cfg.episode_length, "noise": sigma}
 
     def _explore(self, obs: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The authors' exploration: Gaussian noise of std ``sigma`` on the actor's action, clamped to
-        [-1, 1]; with probability epsilon per env and step the whole swarm acts uniformly at random.
-        Returns the action and, for AIRL only, its exploration log-density (log pi, before the clamp)."""
-        E = obs.shape[0]
+        """The authors' exploration: Gaussian noise of std ``sigma`` on the actor's action, clamped to the
+        actor's range [-s, s] (s = action_scale, 1 by default); with probability epsilon per env and step the
+        whole swarm acts uniformly at random in that range. Returns the action and, for AIRL only, its
+        exploration log-density (log pi, before the clamp)."""
+        E, s = obs.shape[0], self.cfg.action_scale
         with torch.no_grad():
             act = self.learner.actor(obs)
         noise = torch.randn(act.shape, generator=self.generator, device=act.device) * sigma
-        act = (act + noise).clamp(-1.0, 1.0)
+        act = (act + noise).clamp(-s, s)
         random_swarm = torch.rand(E, 1, 1, generator=self.generator, device=act.device) < self.cfg.epsilon
-        uniform = torch.rand(act.shape, generator=self.generator, device=act.device) * 2.0 - 1.0
+        uniform = (torch.rand(act.shape, generator=self.generator, device=act.device) * 2.0 - 1.0) * s
         log_pi = None
         if self.discriminator is not None:
-            log_pi = torch.where(random_swarm[..., 0], UNIFORM_LOG_PI, gaussian_log_pi(noise, sigma))
+            log_pi = torch.where(random_swarm[..., 0], uniform_log_pi(s), gaussian_log_pi(noise, sigma))
         return torch.where(random_swarm, uniform, act), log_pi
 
     def train_steps(self) -> dict:
