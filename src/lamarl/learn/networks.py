@@ -23,9 +23,7 @@ class Actor(nn.Module):
     ``scale`` (default 1: the task's whole [-1, 1] N force range, as in the paper) multiplies the tanh; it is
     a setting, not a weight, so a policy file carries it in its header."""
 
-    def __init__(
-        self, obs_dim: int, act_dim: int = 2, hidden: int = 180, layers: int = 3, scale: float = 1.0
-    ) -> None:
+    def __init__(self, obs_dim: int, act_dim: int = 2, hidden: int = 180, layers: int = 3, scale: float = 1.0) -> None:
         super().__init__()
         if not 0 < scale <= 1:
             raise ValueError(f"the actor's output scale must be in (0, 1], got {scale}")
