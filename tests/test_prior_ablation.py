@@ -79,3 +79,33 @@ def test_se_is_a_lower_bound_when_the_run_without_the_prior_never_converges(tmp_
     entry = doc["shapes"]["R"]["per_seed"][0]
     assert entry["lamarl"]["converged_at"] == 3.0 and entry["no-prior"]["converged_at"] is None
     assert entry["se_bound"] and entry["se"] == pytest.approx(10 / 3)
+
+
+def test_the_papers_collision_statement_on_l_and_t_is_checked_and_stated(tmp_path, monkeypatch):
+    import lamarl.learn.run_log as run_log
+    from lamarl.experiments.prior_ablation import to_markdown
+
+    def log(collide_without: float, collide_with: float):
+        def read(path):
+            c = collide_with if "lamarl" in str(path) else collide_without
+            return [
+                {"episode": float(e), **{f"{s}/m2": 40.0 for s in "RLT"}, **{f"{s}/collisions": c for s in "RLT"}}
+                for e in range(1, 11)
+            ]
+
+        return read
+
+    cfg = PriorAblationConfig(shapes=("R", "L", "T"), seeds=(0,), episodes=10, eval_every=1)
+    runs = {("lamarl", 0): tmp_path / "lamarl", ("no-prior", 0): tmp_path / "no-prior"}
+    monkeypatch.setattr(run_log, "read_eval_log", log(12.0, 0.0))
+    doc = analyse(cfg, runs)
+    claim = doc["collision_claim"]
+    assert claim["holds"] is True and claim["shapes"]["L"] == {"lamarl": [0.0], "no-prior": [12.0]}
+    assert set(claim["shapes"]) == {"L", "T"} and claim["paper_episodes"] == 4000
+    text = to_markdown(doc)
+    assert "still collide at the end of training** holds after 10 episodes" in text and "this budget is shorter" in text
+    monkeypatch.setattr(run_log, "read_eval_log", log(0.0, 0.0))
+    assert analyse(cfg, runs)["collision_claim"]["holds"] is False
+    cfg_r = PriorAblationConfig(shapes=("R",), seeds=(0,), episodes=10, eval_every=1)
+    doc_r = analyse(cfg_r, runs)
+    assert doc_r["collision_claim"]["holds"] is None and "still collide" not in to_markdown(doc_r)

@@ -39,6 +39,8 @@ ARMS = ("lamarl", "no-prior")
 #: convergence episodes, "for R, SE = 1360 / 720 = 188.9 %"; the text's "average increase of 185.9 %" is that
 #: ratio averaged)
 PAPER_SE = {"R": 1360 / 720, "average": 1.859}
+#: The paper's Section IV-C: without the prior, "L" and "T" still collide after this many episodes.
+PAPER_COLLIDE = {"shapes": ("L", "T"), "episodes": 4000}
 
 
 class PriorAblationConfig(BaseModel):
@@ -160,6 +162,25 @@ def analyse(cfg: PriorAblationConfig, runs: dict[tuple[str, int], Path]) -> dict
         "se_average": sum(means) / len(means) if means else None,
         "shapes_with_se": len(means),
         "paper": PAPER_SE,
+        "collision_claim": collision_claim(shapes, cfg.episodes),
+    }
+
+
+def collision_claim(shapes: dict, budget: int) -> dict:
+    """The paper's statement that without the prior L and T still collide at the end of training, checked
+    at this experiment's budget: per shape and arm, the colliding robot-steps of each seed's last evaluation.
+    ``holds`` is None when neither shape was evaluated, else whether every seed's run without the prior
+    still collides (its budget may be shorter than the paper's 4000 episodes: the page says so)."""
+    found = {name: shapes[name] for name in PAPER_COLLIDE["shapes"] if name in shapes}
+    per = {
+        name: {arm: [e[arm]["final_collisions"] for e in s["per_seed"]] for arm in ARMS} for name, s in found.items()
+    }
+    ends = [c for arms in per.values() for c in arms["no-prior"] if c is not None and not math.isnan(c)]
+    return {
+        "paper_episodes": PAPER_COLLIDE["episodes"],
+        "episodes": budget,
+        "shapes": per,
+        "holds": (bool(ends) and all(c > 0 for c in ends)) if found else None,
     }
 
 
@@ -243,8 +264,33 @@ def to_markdown(doc: dict) -> str:
         "",
         markdown(header, rows),
         "Collisions at the end: colliding robot-steps in the last evaluation of the run.",
+        *_claim_lines(doc.get("collision_claim")),
     ]
     return "\n".join(lines) + "\n"
+
+
+def _claim_lines(claim: dict | None) -> list[str]:
+    """The check of the paper's statement on L and T, in words (nothing when neither was evaluated)."""
+    if not claim or claim["holds"] is None:
+        return []
+    mean = lambda xs: sum(xs) / len(xs) if xs else math.nan
+    parts = [
+        f"{name}: {_collisions(mean([c for c in arms['no-prior'] if c is not None]))} without the prior, "
+        f"{_collisions(mean([c for c in arms['lamarl'] if c is not None]))} with it"
+        for name, arms in claim["shapes"].items()
+    ]
+    verdict = "holds" if claim["holds"] else "does not hold (some seed's run without the prior no longer collides)"
+    shorter = (
+        f" (the paper's statement is about {claim['paper_episodes']} episodes; this budget is shorter)"
+        if claim["episodes"] < claim["paper_episodes"]
+        else ""
+    )
+    return [
+        "",
+        f"**The paper's statement that without the prior L and T still collide at the end of training** "
+        f"{verdict} after {claim['episodes']} episodes{shorter}: colliding robot-steps in the last evaluation, "
+        f"mean over seeds, {'; '.join(parts)}.",
+    ]
 
 
 def _collisions(value) -> str:
