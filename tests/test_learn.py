@@ -117,6 +117,8 @@ def test_action_scale_bounds_exploration_and_the_policy_file(tmp_path):
         act, _ = trainer._explore(obs, 0.9)
         assert act.abs().max() <= 0.4 and act.abs().max() > 0.3  # noise saturates at the bound
     trainer.run()
+    rows = len(trainer.buffer)
+    assert trainer.buffer.act[:rows].abs().max() <= 0.4 and trainer.buffer.prior[:rows].abs().max() <= 0.4
     actor, header = load_policy_file(tmp_path / "s" / "policy.pt")
     assert header["action_scale"] == 0.4 and actor.scale == 0.4
     wild = actor(torch.randn(64, actor.obs_dim) * 100)
@@ -124,6 +126,8 @@ def test_action_scale_bounds_exploration_and_the_policy_file(tmp_path):
     assert wild.abs().max() > 0.39
     with pytest.raises(ValueError, match="action_scale"):
         TrainConfig(action_scale=1.5)
+    with pytest.raises(ConfigError, match="action_scale must be 1"):
+        TrainConfig(method="airl", experts=str(tmp_path), action_scale=0.5)
 
 
 class NaNRewardBundle:

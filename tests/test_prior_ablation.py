@@ -73,7 +73,7 @@ def test_se_is_a_lower_bound_when_the_run_without_the_prior_never_converges(tmp_
 
     falling = [{"episode": float(e), "R/m2": 1000.0 / e**2, "R/collisions": 5.0} for e in range(1, 11)]
     flat = [{"episode": float(e), "R/m2": 40.0, "R/collisions": 0.0} for e in range(1, 11)]
-    monkeypatch.setattr(run_log, "read_eval_log", lambda path: flat if "lamarl" in str(path) else falling)
+    monkeypatch.setattr(run_log, "read_eval_log", lambda path: flat if path.name == "lamarl" else falling)
     cfg = PriorAblationConfig(shapes=("R",), seeds=(0,), episodes=10, eval_every=1)
     doc = analyse(cfg, {("lamarl", 0): tmp_path / "lamarl", ("no-prior", 0): tmp_path / "no-prior"})
     entry = doc["shapes"]["R"]["per_seed"][0]
@@ -87,7 +87,7 @@ def test_the_papers_collision_statement_on_l_and_t_is_checked_and_stated(tmp_pat
 
     def log(collide_without: float, collide_with: float):
         def read(path):
-            c = collide_with if "lamarl" in str(path) else collide_without
+            c = collide_with if path.name == "lamarl" else collide_without
             return [
                 {"episode": float(e), **{f"{s}/m2": 40.0 for s in "RLT"}, **{f"{s}/collisions": c for s in "RLT"}}
                 for e in range(1, 11)
@@ -103,9 +103,14 @@ def test_the_papers_collision_statement_on_l_and_t_is_checked_and_stated(tmp_pat
     assert claim["holds"] is True and claim["shapes"]["L"] == {"lamarl": [0.0], "no-prior": [12.0]}
     assert set(claim["shapes"]) == {"L", "T"} and claim["paper_episodes"] == 4000
     text = to_markdown(doc)
-    assert "still collide at the end of training** holds after 10 episodes" in text and "this budget is shorter" in text
+    assert "without the prior L and T still collide at the end of training** holds after 10 episodes" in text
+    assert "this budget is shorter" in text and "in 2 last evaluations" in text
     monkeypatch.setattr(run_log, "read_eval_log", log(0.0, 0.0))
     assert analyse(cfg, runs)["collision_claim"]["holds"] is False
     cfg_r = PriorAblationConfig(shapes=("R",), seeds=(0,), episodes=10, eval_every=1)
     doc_r = analyse(cfg_r, runs)
     assert doc_r["collision_claim"]["holds"] is None and "still collide" not in to_markdown(doc_r)
+    for missing in (None, float("nan")):  # no number logged: nothing measured, no verdict
+        monkeypatch.setattr(run_log, "read_eval_log", log(missing, 0.0))
+        nothing = analyse(cfg, runs)
+        assert nothing["collision_claim"]["holds"] is None and "still collide" not in to_markdown(nothing)

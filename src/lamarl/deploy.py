@@ -30,7 +30,8 @@ class DeployError(ValueError):
 
 
 class RobotRuntime:
-    """``RobotRuntime("policy.onnx").act(...)`` -> the robot's force in [-1, 1]² (N)."""
+    """``RobotRuntime("policy.onnx").act(...)`` -> the robot's force in [-s, s]² (N; s = the policy's
+    ``action_scale`` metadata, 1 unless it was trained with a smaller range)."""
 
     def __init__(self, onnx_path: str | Path, *, seed: int = 0) -> None:
         try:

@@ -168,20 +168,28 @@ def analyse(cfg: PriorAblationConfig, runs: dict[tuple[str, int], Path]) -> dict
 
 def collision_claim(shapes: dict, budget: int) -> dict:
     """The paper's statement that without the prior L and T still collide at the end of training, checked
-    at this experiment's budget: per shape and arm, the colliding robot-steps of each seed's last evaluation.
-    ``holds`` is None when neither shape was evaluated, else whether every seed's run without the prior
-    still collides (its budget may be shorter than the paper's 4000 episodes: the page says so)."""
+    at this experiment's budget: per shape and arm, the colliding pairs of each seed's last evaluation.
+    ``holds`` is None when neither shape was evaluated or no run without the prior has a number, else
+    whether every such run still collides (the budget may be shorter than the paper's 4000 episodes: the
+    page says so); ``evaluations_counted`` says how many (shape, seed) runs without the prior had a number."""
     found = {name: shapes[name] for name in PAPER_COLLIDE["shapes"] if name in shapes}
     per = {
-        name: {arm: [e[arm]["final_collisions"] for e in s["per_seed"]] for arm in ARMS} for name, s in found.items()
+        name: {arm: [_number(e[arm]["final_collisions"]) for e in s["per_seed"]] for arm in ARMS}
+        for name, s in found.items()
     }
-    ends = [c for arms in per.values() for c in arms["no-prior"] if c is not None and not math.isnan(c)]
+    ends = [c for arms in per.values() for c in arms["no-prior"] if c is not None]
     return {
         "paper_episodes": PAPER_COLLIDE["episodes"],
         "episodes": budget,
         "shapes": per,
-        "holds": (bool(ends) and all(c > 0 for c in ends)) if found else None,
+        "evaluations_counted": len(ends),
+        "holds": all(c > 0 for c in ends) if ends else None,
     }
+
+
+def _number(value) -> float | None:
+    """A logged count, or None when it is missing or NaN."""
+    return None if value is None or (isinstance(value, float) and math.isnan(value)) else float(value)
 
 
 def _column(shape: str, logs: dict) -> str:
@@ -263,22 +271,23 @@ def to_markdown(doc: dict) -> str:
         + f"** (the paper: {100 * PAPER_SE['average']:.1f} % on average, {100 * PAPER_SE['R']:.1f} % for R).",
         "",
         markdown(header, rows),
-        "Collisions at the end: colliding robot-steps in the last evaluation of the run.",
+        "Collisions at the end: colliding pairs summed over the steps of the run's last evaluation.",
         *_claim_lines(doc.get("collision_claim")),
     ]
     return "\n".join(lines) + "\n"
 
 
 def _claim_lines(claim: dict | None) -> list[str]:
-    """The check of the paper's statement on L and T, in words (nothing when neither was evaluated)."""
+    """The check of the paper's statement on L and T, in words (nothing when it could not be checked)."""
     if not claim or claim["holds"] is None:
         return []
-    mean = lambda xs: sum(xs) / len(xs) if xs else math.nan
+    mean = lambda xs: sum(xs) / len(xs) if xs else None
     parts = [
         f"{name}: {_collisions(mean([c for c in arms['no-prior'] if c is not None]))} without the prior, "
         f"{_collisions(mean([c for c in arms['lamarl'] if c is not None]))} with it"
         for name, arms in claim["shapes"].items()
     ]
+    checked = " and ".join(claim["shapes"])
     verdict = "holds" if claim["holds"] else "does not hold (some seed's run without the prior no longer collides)"
     shorter = (
         f" (the paper's statement is about {claim['paper_episodes']} episodes; this budget is shorter)"
@@ -287,14 +296,14 @@ def _claim_lines(claim: dict | None) -> list[str]:
     )
     return [
         "",
-        f"**The paper's statement that without the prior L and T still collide at the end of training** "
-        f"{verdict} after {claim['episodes']} episodes{shorter}: colliding robot-steps in the last evaluation, "
-        f"mean over seeds, {'; '.join(parts)}.",
+        f"**The paper's statement that without the prior {checked} still collide at the end of training** "
+        f"{verdict} after {claim['episodes']} episodes{shorter}, in {claim['evaluations_counted']} last evaluations "
+        f"without the prior (shapes x seeds): colliding pairs summed over the steps of the last evaluation, mean over seeds, {'; '.join(parts)}.",
     ]
 
 
 def _collisions(value) -> str:
-    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.0f}"
+    return "-" if _number(value) is None else f"{value:.0f}"
 
 
 def plot_fig6(doc: dict, path: Path) -> Path:

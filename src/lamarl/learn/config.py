@@ -49,8 +49,8 @@ class TrainConfig(BaseModel):
     layers: int = setting(3, "hidden layers of actor and critic", paper=3, authors=3, ge=1)
     action_scale: float = setting(
         1.0,
-        "the actor's output range [-s, s] in N (tanh x s; exploration stays inside it); 1: the task's whole "
-        "force range, as in the paper and the authors' code",
+        "the actor's output range [-s, s] in N (tanh x s; explored actions and the prior it is pulled to are "
+        "clamped to it); 1: the task's whole force range, as in the paper and the authors' code",
         paper=1.0,
         authors=1.0,
         gt=0,
@@ -94,7 +94,7 @@ class TrainConfig(BaseModel):
     )
     noise_start: float = setting(
         0.9,
-        "Gaussian exploration std at episode 0 (action units, actions in [-1, 1]); the paper's 'noise scale 0.1'",
+        "Gaussian exploration std at episode 0 (N, whatever action_scale); the paper's 'noise scale 0.1'",
         paper=0.1,
         authors=0.9,
         ge=0,
@@ -160,6 +160,11 @@ class TrainConfig(BaseModel):
             self.functions = method.default_functions
         if method.needs_experts and not self.experts:
             raise ConfigError(f"method {self.method!r} needs --experts DIR (collect it with 'lamarl experts collect')")
+        if method.needs_experts and self.action_scale != 1.0:
+            raise ConfigError(
+                f"method {self.method!r} learns from Mean-shift's actions in [-1, 1]; action_scale must be 1, "
+                f"got {self.action_scale}"
+            )
         if not method.uses_prior:
             self.alpha = self.alpha_warmup = 0.0
         elif self.alpha == 0:

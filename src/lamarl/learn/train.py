@@ -182,7 +182,8 @@ class Trainer:
             next_obs, _, _, _, _ = task.step(act)
             t3 = time.perf_counter()
             reward = self._guard("reward", self.bundle.reward(task))
-            self._guard("prior action", prior)
+            # the actor is pulled towards the prior only as far as it can reach (a prior may ask for more)
+            prior = self._guard("prior action", prior).clamp(-cfg.action_scale, cfg.action_scale)
             t4 = time.perf_counter()
             self.buffer.push(
                 obs.reshape(E * N, -1),
