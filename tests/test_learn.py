@@ -80,7 +80,8 @@ def test_presets_and_methods():
     assert mdr.functions == "mdr" and mdr.alpha == 0.0
     assert tiny(gamma=0.5).gamma == 0.5  # an explicit value beats the preset
     tuned = tiny()  # the default
-    assert tuned.preset == "tuned" and (tuned.alpha, tuned.gamma, tuned.noise_start) == (0.15, 0.95, 0.9)
+    assert tuned.preset == "tuned" and (tuned.alpha, tuned.gamma, tuned.noise_start) == (0.25, 0.95, 0.9)
+    assert (tuned.epsilon, tuned.alpha_warmup) == (0.6, 0.15)  # the paper's exploration rate, the authors' warm-up
     assert tuned.task.function_r_avoid == 0.13 and tuned.task.r_avoid == 0.1  # collisions still counted at 0.2 m
     assert official.task.function_r_avoid is None and official.alpha == 0.015
     from lamarl.tasks.assembly import AssemblyConfig
@@ -331,9 +332,11 @@ def test_presets_are_the_documented_values_and_explicit_fields_win():
     official, tuned, paper = (preset_values(p) for p in ("official", "tuned", "paper"))
     assert official["gamma"] == 0.95 and paper["gamma"] == 0.99 and official["obs_layout"] == "official"
     assert (official["epsilon"], paper["epsilon"]) == (0.1, 0.6)
-    # tuned = the authors' code + a 10x prior weight + the functions' 1.3 r_avoid safety margin
+    # tuned = the authors' code + a ~17x prior weight + the functions' 1.3 r_avoid safety margin + the paper's
+    # exploration rate
     changed = {k for k in tuned if tuned[k] != official.get(k)}
-    assert changed == {"alpha", "function_margin"} and tuned["alpha"] == 0.15 and tuned["function_margin"] == 1.3
+    assert changed == {"alpha", "function_margin", "epsilon"} and tuned["function_margin"] == 1.3
+    assert (tuned["alpha"], tuned["epsilon"]) == (0.25, paper["epsilon"])
     cfg = TrainConfig(preset="paper", gamma=0.9)
     assert cfg.gamma == 0.9 and cfg.epsilon == 0.6 and cfg.task.obs_layout == "paper"
     assert TrainConfig(preset="official").function_margin is None

@@ -1,7 +1,7 @@
 """The one source of a training run's settings: every field, its unit, its default and its presets.
 
-A field's default is the ``tuned`` preset's value (the default preset: the authors' code made
-collision-free, docs/study_collisions.md). Where the paper or the authors' code use another value, the
+A field's default is the ``tuned`` preset's value (the default preset: the authors' code with a 1.3 r_avoid
+margin in the functions, a stronger prior weight and the paper's exploration rate; docs/study_collisions.md). Where the paper or the authors' code use another value, the
 field carries it as ``paper=`` / ``authors=``; the ``paper`` and ``official`` presets apply those values
 to every field the user did not set. The command line reads its defaults and help from here.
 """
@@ -68,15 +68,19 @@ class TrainConfig(BaseModel):
     )
     tau: float = setting(0.01, "soft target update rate (not stated in the paper)", authors=0.01, gt=0, le=1)
     alpha: float = setting(
-        0.15,
+        0.25,
         "prior weight on ||a - a_prior||^2 in the actor loss; not stated in the paper, whose preset takes the "
-        "authors' effective 0.015 (0.03 x a per-component MSE); tuned: 0.15",
+        "authors' effective 0.015 (0.03 x a per-component MSE); tuned: 0.25 (keeps epsilon 0.6 collision-free)",
         paper=0.015,
         authors=0.015,
         ge=0,
     )
     alpha_warmup: float = setting(
-        0.15, "prior weight of the first alpha_warmup_updates updates", paper=0.015, authors=0.15, ge=0
+        0.15,
+        "prior weight of the first alpha_warmup_updates updates (tuned: the authors' 0.15)",
+        paper=0.015,
+        authors=0.15,
+        ge=0,
     )
     alpha_warmup_updates: int = setting(
         20, "updates that use alpha_warmup (the authors': the 20 after episode 0)", paper=0, authors=20, ge=0
@@ -85,8 +89,9 @@ class TrainConfig(BaseModel):
         True, "skip rows whose prior action is ~0 (|component| < 0.01) in the prior term", paper=False, authors=True
     )
     epsilon: float = setting(
-        0.1,
-        "P(the whole swarm acts uniformly at random) per step; the paper's 'exploration rate 0.6'",
+        0.6,
+        "P(the whole swarm acts uniformly at random) per step; the paper's 'exploration rate 0.6' (the authors' "
+        "code: 0.1)",
         paper=0.6,
         authors=0.1,
         ge=0,
