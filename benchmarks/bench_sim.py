@@ -25,6 +25,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import statistics
 import time
@@ -271,17 +272,23 @@ def main(argv: list[str] | None = None) -> None:
     if "sensing" in sections:
         print(
             "\n| sensing (task.step, random actions) | layout | N | n_envs | dense ms/step | grid ms/step "
-            "| grid speed-up |"
+            "| grid speed-up | kernel ms/step | kernel speed-up |"
         )
-        print("|---|---|---:|---:|---:|---:|---:|")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
         for layout in ("official", "paper"):
             for N, E in ((30, 1), (30, 1024), (300, 1), (1000, 1)):
                 if task_bytes(E, N) / 1e9 > args.max_gb:
                     continue
                 dense = bench_task(E, N, device, gen, sensing="dense", layout=layout, **kw)
                 grid = bench_task(E, N, device, gen, sensing="grid", layout=layout, **kw)
+                kernel = (  # the compiled dense kernel runs on the CPU only
+                    bench_task(E, N, device, gen, sensing="kernel", layout=layout, **kw)
+                    if device.type == "cpu"
+                    else math.nan
+                )
                 print(
-                    f"| | {layout} | {N} | {E} | {dense * 1e3:.2f} | {grid * 1e3:.2f} | {dense / grid:.2f}x |",
+                    f"| | {layout} | {N} | {E} | {dense * 1e3:.2f} | {grid * 1e3:.2f} | {dense / grid:.2f}x "
+                    f"| {kernel * 1e3:.2f} | {dense / kernel:.2f}x |",
                     flush=True,
                 )
 

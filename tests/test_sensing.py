@@ -1,6 +1,7 @@
-"""Grid sensing (a window of the shape's lattice per robot) equals dense sensing (every robot against every
-cell) exactly: every perception field and the observation, on random states of both layouts, with
-rotated and shifted shapes, robots far outside, partial resets and shape switches."""
+"""Grid sensing (a window of the shape's lattice per robot) and the compiled kernel (numba loops) equal dense
+sensing (every robot against every cell, in torch) exactly: every perception field and the observation, on
+random states of both layouts, with rotated and shifted shapes, robots far outside, partial resets and shape
+switches."""
 
 from __future__ import annotations
 
@@ -13,13 +14,16 @@ import torch
 from lamarl.errors import ConfigError, ShapeError
 from lamarl.shapes import Region, get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
-from lamarl.tasks.sensing import CellLattice
+from lamarl.tasks.sensing import CellLattice, sense_dense
+from lamarl.tasks.sensing_kernel import sense_kernel
 
 
-def twins(cfg: AssemblyConfig, n_envs: int, seed: int):
-    grid = AssemblyTask(cfg, n_envs=n_envs, sensing="grid")
+def twins(cfg: AssemblyConfig, n_envs: int, seed: int, fast: str = "grid"):
+    """A task sensing with ``fast`` (grid or kernel) and one with torch's dense sensing, reset alike."""
+    grid = AssemblyTask(cfg, n_envs=n_envs, sensing=fast)
     dense = AssemblyTask(cfg, n_envs=n_envs, sensing="dense")
-    assert grid.lattice is not None and dense.lattice is None
+    assert (grid.lattice is not None) == (fast == "grid") and dense.lattice is None
+    assert dense._sense_dense is sense_dense and (fast == "grid" or grid._sense_dense is sense_kernel)
     return grid, dense, grid.reset(seed=seed)[0], dense.reset(seed=seed)[0]
 
 
@@ -38,12 +42,16 @@ def assert_same(grid: AssemblyTask, dense: AssemblyTask, obs_g, obs_d, where: st
     assert torch.equal(p.cell_window_dist[ok], d_at[ok]), f"{where}: window distances differ"
     n_w, n_d = (p.cell_window_dist < r).sum(-1), (q.cell_window_dist < r).sum(-1)
     assert torch.equal(n_w, n_d), f"{where}: the window misses a sensed cell"
+    if grid.lattice is None:  # the kernel tests every cell too: the same ids and distances
+        assert torch.equal(p.cell_window_ids, q.cell_window_ids), f"{where}: window ids differ"
+        assert torch.equal(p.cell_window_dist, q.cell_window_dist), f"{where}: distances differ"
 
 
+@pytest.mark.parametrize("fast", ["grid", "kernel"])
 @pytest.mark.parametrize("layout", ["official", "paper"])
-def test_grid_equals_dense_along_random_rollouts(layout):
+def test_grid_and_kernel_equal_dense_along_random_rollouts(layout, fast):
     cfg = AssemblyConfig(obs_layout=layout, shapes=("R", "L", "T", "plus", "O"), switch_every=15, max_steps=None)
-    grid, dense, obs_g, obs_d = twins(cfg, n_envs=6, seed=3)
+    grid, dense, obs_g, obs_d = twins(cfg, n_envs=6, seed=3, fast=fast)
     assert_same(grid, dense, obs_g, obs_d, "reset")
     actions = torch.Generator().manual_seed(0)
     inside_seen = outside_seen = 0
@@ -60,11 +68,13 @@ def test_grid_equals_dense_along_random_rollouts(layout):
     assert inside_seen > 0 and outside_seen > 0  # both branches of the nearest-cell search ran
 
 
-def test_grid_equals_dense_for_states_drawn_anywhere():
+@pytest.mark.parametrize("fast", ["grid", "kernel"])
+@pytest.mark.parametrize("layout", ["official", "paper"])
+def test_grid_and_kernel_equal_dense_for_states_drawn_anywhere(layout, fast):
     """Robots anywhere in the arena and packed on the shape (occupancy, crowded windows), several sizes."""
     for n, seed in ((30, 0), (8, 1), (120, 2)):
-        cfg = AssemblyConfig(n_robots=n, obs_layout="official", shapes=("A", "M", "plus"))
-        grid, dense, *_ = twins(cfg, n_envs=3, seed=seed)
+        cfg = AssemblyConfig(n_robots=n, obs_layout=layout, shapes=("A", "M", "plus"))
+        grid, dense, *_ = twins(cfg, n_envs=3, seed=seed, fast=fast)
         g = torch.Generator().manual_seed(seed)
         half = cfg.physics.arena_half
         for trial in range(4):
@@ -108,8 +118,33 @@ def test_cells_set_by_hand_are_sensed_densely_and_a_reset_restores_the_shapes():
         task.set_cells(torch.zeros(2, 3, 2), [0.05, 0.05, 0.05])
 
 
+@pytest.mark.parametrize("layout", ["official", "paper"])
+def test_the_kernel_compares_thresholds_in_float32_as_torch_does(layout):
+    """0.7 and 0.35 round down to float32: a cell at exactly float32(0.7) is not sensed, in float32 as in
+    torch; a float64 comparison would sense it. Likewise for occupancy at float32(0.35)."""
+    cfg = AssemblyConfig(n_robots=2, r_sense=0.7, r_avoid=0.35, n_hc=4, obs_layout=layout, check_feasible=False)
+    r_sense, r_avoid = (float(np.float32(x)) for x in (0.7, 0.35))
+    assert r_sense < 0.7 and r_avoid < 0.35
+    cells = torch.tensor([[[0.0, 0.0], [0.0, 1.0], [1.0, 1.0], [2.0, 0.0]]])
+    tasks = [AssemblyTask(cfg, sensing=s) for s in ("kernel", "dense")]
+    for task in tasks:
+        task.reset(seed=0)
+        task.set_cells(cells, l_cell=0.1)
+        task.pos = torch.tensor([[[0.0, r_sense], [2.0, r_avoid]]])  # d = the float32 threshold exactly
+        task.perception = task.perceive()
+    kernel, dense = (t.perception for t in tasks)
+    for f in fields(kernel):
+        a, b = getattr(kernel, f.name), getattr(dense, f.name)
+        assert (a is b is None) or torch.equal(a, b), f"perception.{f.name} differs"
+    assert kernel.cell_window_dist[0, 0, 0] == r_sense and kernel.cell_window_dist[0, 1, 3] == r_avoid
+    assert 0 not in kernel.free_cell_ids[0, 0].tolist()  # at r_sense exactly: not sensed
+    assert not bool(kernel.occupied[0, 3])  # at r_avoid exactly: not occupied
+
+
 def test_auto_sensing_picks_the_faster_one():
     assert AssemblyTask(AssemblyConfig(shapes=("T",)), sensing="grid").lattice is not None
     assert AssemblyTask(AssemblyConfig(shapes=("T",), r_sense=3.0)).lattice is None
-    assert AssemblyTask(AssemblyConfig(shapes=("T",))).lattice is None  # auto: 30 robots, dense is faster
+    auto = AssemblyTask(AssemblyConfig(shapes=("T",)))
+    assert auto.lattice is None and auto._sense_dense is sense_kernel  # 30 robots: dense, compiled, is faster
+    assert AssemblyTask(AssemblyConfig(shapes=("T",)), sensing="dense")._sense_dense is sense_dense
     assert AssemblyTask(AssemblyConfig(n_robots=300, shapes=("T",))).lattice is not None

@@ -59,7 +59,15 @@ from lamarl.shapes import LETTERS, Region, Scaling, get_shape
 from lamarl.sim.neighbours import use_list, within_radius
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
-from lamarl.tasks.sensing import CellLattice, SensingRule, random_keys, sense_dense, sense_grid, to_world
+from lamarl.tasks.sensing import (
+    CellLattice,
+    CellSensing,
+    SensingRule,
+    random_keys,
+    sense_dense,
+    sense_grid,
+    to_world,
+)
 
 ObsLayout = Literal["paper", "official"]
 InitMode = Literal["mixed", "arena", "cluster"]
@@ -191,10 +199,12 @@ class AssemblyTask:
 
     One ``torch.Generator`` (on the task's device) drives every random draw; ``reset(seed=s)`` reseeds it.
     ``sensing`` picks how cells are sensed (:mod:`lamarl.tasks.sensing`): ``"grid"``, a window of the shape's
-    lattice around each robot, or ``"dense"``, every robot against every cell. Both give the same
+    lattice around each robot, ``"dense"``, every robot against every cell, or ``"kernel"``, the dense
+    sensing as compiled CPU loops (:mod:`lamarl.tasks.sensing_kernel`, numba). All three give the same
     numbers. ``"auto"`` (the default) is grid where grid is faster (shapes of more than four windows of
-    cells: larger swarms than the default 30 robots). Grid cannot serve cells set by :meth:`set_cells` or
-    ``r_avoid > r_sense``; those are sensed densely. ``pairs`` picks how robot pairs are found
+    cells: larger swarms than the default 30 robots), else the kernel on CPU where numba imports, else
+    dense. Grid cannot serve cells set by :meth:`set_cells` or ``r_avoid > r_sense``; those are sensed
+    densely (by the kernel where it is in use). ``pairs`` picks how robot pairs are found
     (:mod:`lamarl.sim.neighbours`): ``"dense"``, the pair matrix, or ``"list"``, a neighbour list of the
     robots within ``max(r_sense, 2 r_avoid)``; ``"auto"`` (the default) lists from 300 robots on.
     """
@@ -205,7 +215,7 @@ class AssemblyTask:
         n_envs: int = 1,
         device: str | torch.device = "cpu",
         reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
-        sensing: Literal["auto", "grid", "dense"] = "auto",
+        sensing: Literal["auto", "grid", "dense", "kernel"] = "auto",
         pairs: Literal["auto", "dense", "list"] = "auto",
     ) -> None:
         self.config = config or AssemblyConfig()
@@ -236,14 +246,14 @@ class AssemblyTask:
         self._bank_offset = torch.tensor(
             [max(0.0, min(cfg.offset_range, half - r.radius - 0.05)) for r in self.regions], device=self.device
         )
-        if sensing not in ("auto", "grid", "dense"):
-            raise ConfigError(f"sensing must be 'auto', 'grid' or 'dense', got {sensing!r}")
+        if sensing not in ("auto", "grid", "dense", "kernel"):
+            raise ConfigError(f"sensing must be 'auto', 'grid', 'dense' or 'kernel', got {sensing!r}")
         if pairs not in ("auto", "dense", "list"):
             raise ConfigError(f"pairs must be 'auto', 'dense' or 'list', got {pairs!r}")
         self.pairs = "list" if use_list(cfg.n_robots, pairs) else "dense"
         self.lattice = (
             CellLattice(self.regions, cfg.r_sense, cfg.r_avoid, self.device)
-            if sensing != "dense" and cfg.r_avoid <= cfg.r_sense
+            if sensing in ("auto", "grid") and cfg.r_avoid <= cfg.r_sense
             else None
         )
         if (
@@ -255,6 +265,7 @@ class AssemblyTask:
             # (30 robots: 484 cells against 185 slots; dense 1.3x faster at one env, grid 1.3-1.8x at 1024
             # envs; 1000 robots: grid 7-10x; benchmarks/bench_sim.py --sections sensing)
             self.lattice = None
+        self._sense_dense = self._dense_sensing(sensing)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
         E, N = n_envs, cfg.n_robots
@@ -362,6 +373,22 @@ class AssemblyTask:
         self.l_cell = side.expand(self.n_envs).clone()
         self.lattice = None
         self.perception = self.perceive()
+
+    def _dense_sensing(self, sensing: str) -> Callable[..., CellSensing]:
+        """The implementation of dense sensing: the compiled kernel (asked for, or ``auto`` on CPU where numba
+        imports), else torch's."""
+        wanted = sensing == "kernel" or (sensing == "auto" and self.device.type == "cpu")
+        if not wanted:
+            return sense_dense
+        if self.device.type != "cpu":
+            raise ConfigError(f"sensing='kernel' runs on the CPU; this task is on {self.device}")
+        try:
+            from lamarl.tasks.sensing_kernel import sense_kernel
+        except ImportError as err:
+            if sensing == "kernel":
+                raise ConfigError(f"sensing='kernel' needs numba ({err}); use sensing='dense'") from err
+            return sense_dense
+        return sense_kernel
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, *, seed: int | None = None, env_index: EnvIndex = None) -> tuple[torch.Tensor, dict]:
@@ -501,7 +528,7 @@ class AssemblyTask:
         keys = random_keys(self.generator, E, self.cells.shape[1], self.device) if cfg.obs_layout == "paper" else None
         rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc)
         if self.lattice is None:
-            cells = sense_dense(pos, self.cells, self.cell_valid, self.l_cell, rule, keys)
+            cells = self._sense_dense(pos, self.cells, self.cell_valid, self.l_cell, rule, keys)
         else:
             cos, sin = torch.cos(self.rotation), torch.sin(self.rotation)
             cells = sense_grid(
@@ -536,8 +563,11 @@ class AssemblyTask:
     def _cell_positions(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``[E, N, M, 2]`` world positions of the cells ``ids`` ``[E, N, M]`` (0 where ``mask`` is False)."""
         E, C = self.cells.shape[:2]
-        rows = ids.clamp_min(0) + (torch.arange(E, device=self.device) * C).view(E, 1, 1)
-        return self.cells.reshape(-1, 2)[rows] * mask.unsqueeze(-1)
+        # each float32 (x, y) pair read as one 64-bit word: one gather per env's row of words, then the zero
+        # word (0.0, 0.0) where padded; 3-4x faster than advanced indexing of [.., 2] rows
+        words = self.cells.contiguous().view(torch.int64).view(E, C)
+        picked = torch.gather(words, 1, ids.clamp_min(0).view(E, -1)).view(ids.shape).masked_fill_(~mask, 0)
+        return picked.view(torch.float32).view(*ids.shape, 2)
 
     # ------------------------------------------------------------------ observation
     def observation(self) -> torch.Tensor:
@@ -552,7 +582,7 @@ class AssemblyTask:
         neighbours = torch.cat([rel_p, rel_v], -1).reshape(E, N, 4 * cfg.n_hn)
         inside = p.in_region.unsqueeze(-1)
         target_rel = torch.where(inside, torch.zeros_like(self.pos), p.target_cell - self.pos)
-        cells_rel = (p.obs_cell_pos - self.pos.unsqueeze(2)) * p.obs_cell_mask.unsqueeze(-1)
+        cells_rel = (p.obs_cell_pos - self.pos.unsqueeze(2)).masked_fill_(~p.obs_cell_mask.unsqueeze(-1), 0.0)
         cells_rel = cells_rel.reshape(E, N, 2 * cfg.n_hc)
         parts = [self.pos, self.vel, neighbours, target_rel]
         if cfg.obs_layout == "official":

@@ -14,6 +14,9 @@ states, partial resets and shape switches included):
   nearest cell of a point further than a cell from the shape always is one: an interior cell has a closer
   neighbour). Its cost grows with the robots, not with the robots times the cells.
 
+A third, :func:`lamarl.tasks.sensing_kernel.sense_kernel`, computes :func:`sense_dense`'s result in compiled
+CPU loops (numba), one pass per robot; it is the default at the default sizes on CPU.
+
 Both measure distances the same way, in the world frame (:func:`distance`), and both list cells in
 ascending cell order: the window is traversed in raster order, which is the cells' order (a shape's cells
 are numbered row by row, :func:`lamarl.shapes.region_from_mask`).
