@@ -5,6 +5,7 @@ switches."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 
 import numpy as np
@@ -14,7 +15,7 @@ import torch
 from lamarl.errors import ConfigError, ShapeError
 from lamarl.shapes import Region, get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
-from lamarl.tasks.sensing import CellLattice, sense_dense
+from lamarl.tasks.sensing import CellLattice, SensingRule, sense_dense
 from lamarl.tasks.sensing_kernel import sense_kernel
 
 
@@ -148,3 +149,20 @@ def test_auto_sensing_picks_the_faster_one():
     assert auto.lattice is None and auto._sense_dense is sense_kernel  # 30 robots: dense, compiled, is faster
     assert AssemblyTask(AssemblyConfig(shapes=("T",)), sensing="dense")._sense_dense is sense_dense
     assert AssemblyTask(AssemblyConfig(n_robots=300, shapes=("T",))).lattice is not None
+
+
+def test_the_kernel_takes_nan_distances_as_torch_does_and_refuses_bad_keys():
+    """A NaN cell (set_cells is given anything) is the nearest, as torch's min has it; the kernel does no
+    bounds checks, so it refuses keys that do not fit rather than read past them."""
+    rule = SensingRule(r_avoid=0.05, r_sense=0.5, layout="official", n_hc=2)
+    cells = torch.tensor([[[math.nan, 0.0], [0.1, 0.0], [0.2, 0.0]]])
+    args = (torch.tensor([[[0.1, 0.0]]]), cells, torch.ones(1, 3, dtype=torch.bool), torch.tensor([0.1]))
+    kernel, dense = sense_kernel(*args, rule), sense_dense(*args, rule)
+    for f in fields(kernel):
+        a, b = getattr(kernel, f.name), getattr(dense, f.name)
+        assert torch.equal(a, b) or (f.name == "window_dist" and torch.equal(a.isnan(), b.isnan())), f.name
+    paper = SensingRule(r_avoid=0.05, r_sense=0.5, layout="paper", n_hc=2)
+    with pytest.raises(ValueError, match="int64 keys of shape"):
+        sense_kernel(*args, paper, keys=None)
+    with pytest.raises(ValueError, match="int64 keys of shape"):
+        sense_kernel(*args, paper, keys=torch.zeros(1, 2, dtype=torch.int64))

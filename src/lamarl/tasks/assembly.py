@@ -384,7 +384,7 @@ class AssemblyTask:
             raise ConfigError(f"sensing='kernel' runs on the CPU; this task is on {self.device}")
         try:
             from lamarl.tasks.sensing_kernel import sense_kernel
-        except ImportError as err:
+        except Exception as err:  # numba missing, or failing to set up on this platform
             if sensing == "kernel":
                 raise ConfigError(f"sensing='kernel' needs numba ({err}); use sensing='dense'") from err
             return sense_dense

@@ -22,8 +22,16 @@ import torch
 
 from lamarl.tasks.sensing import CellSensing, SensingRule
 
-_jit = numba.njit(cache=True, nogil=True)
 _f32 = np.float32
+
+
+def _jit(function):
+    """Compiled, cached on disk where numba finds a writable place (next to this file, ~/.cache, or
+    NUMBA_CACHE_DIR); compiled in memory where it finds none (a read-only install without a home)."""
+    try:
+        return numba.njit(cache=True, nogil=True)(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True)(function)
 
 
 @_jit
@@ -71,7 +79,7 @@ def _decide(d, l_cell, r_avoid, r_sense, c_inside, official, keys, target, insid
                 v = d[e, n, c]
                 if v < r_avoid:
                     occupied[e, c] = True
-                if v < best:  # the first of equal minima, as torch's min
+                if v < best or (v != v and best == best):  # the first minimum, or the first NaN, as torch's
                     best, best_c = v, c
             target[e, n] = best_c
             inside[e, n] = best < limit
@@ -110,6 +118,10 @@ def sense_kernel(
     """:func:`~lamarl.tasks.sensing.sense_dense` on CPU tensors, same arguments, same result."""
     E, N, _ = pos.shape
     C, m = cells.shape[1], rule.n_hc
+    if pos.dtype != torch.float32 or cells.dtype != torch.float32 or l_cell.dtype != torch.float32:
+        raise TypeError("sense_kernel computes in float32: pos, cells and l_cell must be float32")
+    if rule.layout == "paper" and (keys is None or tuple(keys.shape) != (E, C) or keys.dtype != torch.int64):
+        raise ValueError(f"the paper layout needs int64 keys of shape {(E, C)} (random_keys)")  # no bounds checks
     as_np = lambda t: t.detach().contiguous().numpy()
     valid = as_np(cell_valid)
     d = torch.empty(E, N, C, dtype=torch.float32)
