@@ -1,8 +1,8 @@
 """The one source of a training run's settings: every field, its unit, its default and its presets.
 
 A field's default is the ``tuned`` preset's value (the default preset: the authors' code with a 1.3 r_avoid
-margin in the functions, a stronger prior weight and the paper's exploration rate; docs/study_collisions.md). Where the paper or the authors' code use another value, the
-field carries it as ``paper=`` / ``authors=``; the ``paper`` and ``official`` presets apply those values
+margin in the functions, a stronger prior weight and the paper's exploration rate; docs/study_collisions.md).
+Where the paper or the authors' code use another value, the field carries it as ``paper=`` / ``authors=``; the ``paper`` and ``official`` presets apply those values
 to every field the user did not set. The command line reads its defaults and help from here.
 """
 
