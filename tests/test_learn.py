@@ -131,6 +131,31 @@ def test_action_scale_bounds_exploration_and_the_policy_file(tmp_path):
         TrainConfig(method="airl", experts=str(tmp_path), action_scale=0.5)
 
 
+@pytest.mark.parametrize("layout", ["paper", "official"])
+def test_observation_normalisation_divides_by_physical_ranges_and_travels_in_the_policy_file(tmp_path, layout):
+    """``obs_norm`` feeds actor and critic observation / range (one range per component, in the task's
+    layout); the saved policy divides the same way when loaded, and is an ordinary policy otherwise."""
+    trainer = Trainer(tiny(obs_norm=True, obs_layout=layout), tmp_path / "n")
+    task_cfg = trainer.cfg.task
+    ranges = torch.tensor(task_cfg.observation_ranges())
+    assert ranges.shape == (task_cfg.obs_dim,)
+    obs, _ = trainer.task.reset(seed=0)
+    assert (obs.abs() <= ranges * 1.0001).all()  # no component beyond its stated range
+    assert obs.abs().amax((0, 1)).div(ranges).max() > 0.3  # and the ranges are not loose
+    trainer.run()
+    actor, header = load_policy_file(tmp_path / "n" / "policy.pt")
+    assert header["obs_ranges"] == pytest.approx(ranges.tolist())
+    plain = torch.nn.Sequential(*actor.net)  # the same weights without the division
+    x = obs.reshape(-1, task_cfg.obs_dim)
+    torch.testing.assert_close(actor(x), torch.tanh(plain(x / ranges)))
+    torch.testing.assert_close(trainer.learner.actor(x), actor(x))
+    q = trainer.learner.critic
+    torch.testing.assert_close(q(x, actor(x)), q.net(torch.cat([x / ranges, actor(x)], -1)).squeeze(-1))
+    Trainer(tiny(), tmp_path / "d").run()
+    default_actor, default_header = load_policy_file(tmp_path / "d" / "policy.pt")
+    assert "obs_ranges" not in default_header and "obs_ranges" not in default_actor.state_dict()
+
+
 class NaNRewardBundle:
     """Stands for a bundle whose reward went NaN at run time."""
 

@@ -122,6 +122,13 @@ class TrainConfig(BaseModel):
         paper="paper",
         authors="official",
     )
+    obs_norm: bool = setting(
+        False,
+        "divide each observation component by its physical range (arena half-width, r_sense, v_max) before "
+        "actor and critic; neither the paper nor the authors' code do",
+        paper=False,
+        authors=False,
+    )
     function_margin: float | None = setting(
         1.3,
         "the generated prior and reward get r_avoid x this (a safety margin: 0.13 m at the default 0.1 m); "

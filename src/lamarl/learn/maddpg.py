@@ -51,11 +51,12 @@ class MADDPG:
         alpha: float = 0.0,
         prior_mask: bool = False,
         precision: str = "fp32",
+        obs_ranges=None,
         device: str | torch.device = "cpu",
     ) -> None:
         self.device = torch.device(device)
-        self.actor = Actor(obs_dim, act_dim, hidden, layers, action_scale).to(self.device)
-        self.critic = Critic(obs_dim, act_dim, hidden, layers).to(self.device)
+        self.actor = Actor(obs_dim, act_dim, hidden, layers, action_scale, obs_ranges).to(self.device)
+        self.critic = Critic(obs_dim, act_dim, hidden, layers, obs_ranges).to(self.device)
         self.target_actor = copy.deepcopy(self.actor)
         self.target_critic = copy.deepcopy(self.critic)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr_actor)

@@ -46,6 +46,8 @@ def atomic_torch_save(obj, path: Path) -> None:
 def save_policy(path: str | Path, actor: Actor, meta: dict) -> Path:
     path = Path(path)
     header = {"obs_dim": actor.obs_dim, "act_dim": actor.act_dim, "action_scale": actor.scale, **meta}
+    if actor.normalised:  # the divisor is also in the state dict; the header says so without loading it
+        header["obs_ranges"] = actor.obs_ranges.tolist()
     atomic_torch_save({"header": json.dumps(header), "actor": actor.state_dict()}, path)
     return path
 
@@ -63,6 +65,7 @@ def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
             header.get("hidden", 180),
             header.get("layers", 3),
             header.get("action_scale", 1.0),
+            header.get("obs_ranges"),
         )
         actor.load_state_dict(data["actor"])
     except PolicyError:

@@ -94,6 +94,7 @@ class Trainer:
             alpha=cfg.alpha,
             prior_mask=cfg.prior_mask,
             precision=cfg.precision,
+            obs_ranges=cfg.task.observation_ranges() if cfg.obs_norm else None,
             device=cfg.device,
         )
         self.buffer = ReplayBuffer(cfg.buffer_rows, cfg.task.obs_dim, 2, device=cfg.device)

@@ -178,6 +178,17 @@ class AssemblyConfig(BaseModel):
         extra = 2 if self.obs_layout == "official" else 0
         return 6 + 4 * self.n_hn + 2 * self.n_hc + extra
 
+    def observation_ranges(self) -> list[float]:
+        """Each observation component's physical range, in the observation's order: the arena half-width for
+        the position, ``r_sense`` for offsets to neighbours and cells, ``v_max`` for velocities (twice that
+        for relative ones), the arena's width for the offset to the target cell. A learner that divides by
+        them sees numbers of order 1 (``lamarl train --set obs_norm=true``)."""
+        half, v, r = self.physics.arena_half, self.physics.v_max, self.r_sense
+        ranges = [half, half, v, v] + [r, r, 2 * v, 2 * v] * self.n_hn + [2 * half, 2 * half]
+        if self.obs_layout == "official":
+            ranges += [v, v]
+        return ranges + [r, r] * self.n_hc
+
 
 def _as_index(env_index: EnvIndex, n_envs: int, device: torch.device) -> torch.Tensor:
     """None -> all envs; a bool mask or a list/tensor of indices -> long index tensor."""
