@@ -272,42 +272,43 @@ def main(argv: list[str] | None = None) -> None:
     if "sensing" in sections:
         print(
             "\n| sensing (task.step, random actions) | layout | N | n_envs | dense ms/step | grid ms/step "
-            "| grid speed-up | kernel ms/step | kernel speed-up |"
+            "| grid speed-up | kernel ms/step | kernel speed-up | grid-kernel ms/step | grid-kernel speed-up |"
         )
-        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for layout in ("official", "paper"):
             for N, E in ((30, 1), (30, 1024), (300, 1), (1000, 1)):
                 if task_bytes(E, N) / 1e9 > args.max_gb:
                     continue
                 dense = bench_task(E, N, device, gen, sensing="dense", layout=layout, **kw)
                 grid = bench_task(E, N, device, gen, sensing="grid", layout=layout, **kw)
-                kernel = (  # the compiled dense kernel runs on the CPU only
-                    bench_task(E, N, device, gen, sensing="kernel", layout=layout, **kw)
-                    if device.type == "cpu"
-                    else math.nan
+                # the compiled kernels run on the CPU only
+                kernel, grid_kernel = (
+                    bench_task(E, N, device, gen, sensing=s, layout=layout, **kw) if device.type == "cpu" else math.nan
+                    for s in ("kernel", "grid-kernel")
                 )
                 print(
                     f"| | {layout} | {N} | {E} | {dense * 1e3:.2f} | {grid * 1e3:.2f} | {dense / grid:.2f}x "
-                    f"| {kernel * 1e3:.2f} | {dense / kernel:.2f}x |",
+                    f"| {kernel * 1e3:.2f} | {dense / kernel:.2f}x | {grid_kernel * 1e3:.2f} | {dense / grid_kernel:.2f}x |",
                     flush=True,
                 )
 
     if "scaling" in sections:
         print(
             "\n| Mean-shift closed loop, one env, after 100 steps | N | steps/s | us per robot-step | vs N = 30 "
-            "| dense sensing, us per robot-step | speed-up over dense | pair matrix, us per robot-step "
-            "| speed-up over the pair matrix |"
+            "| dense sensing, us per robot-step | speed-up over dense | torch grid sensing, us per robot-step "
+            "| speed-up over torch grid | pair matrix, us per robot-step | speed-up over the pair matrix |"
         )
-        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         base = None
         for N in (30, 100, 300, 1000):
             s = bench_meanshift(1, N, device, settle=100, **kw)
             d = bench_meanshift(1, N, device, sensing="dense", settle=100, **kw)
+            g = bench_meanshift(1, N, device, sensing="grid", settle=100, **kw)
             m = bench_meanshift(1, N, device, settle=100, pairs="dense", **kw)
             base = base or s / 30
             print(
                 f"| | {N} | {1 / s:,.1f} | {s / N * 1e6:.1f} | {s / N / base:.2f}x | {d / N * 1e6:.1f} | {d / s:.2f}x "
-                f"| {m / N * 1e6:.1f} | {m / s:.2f}x |",
+                f"| {g / N * 1e6:.1f} | {g / s:.2f}x | {m / N * 1e6:.1f} | {m / s:.2f}x |",
                 flush=True,
             )
     if "reference" not in sections:

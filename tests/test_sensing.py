@@ -15,16 +15,18 @@ import torch
 from lamarl.errors import ConfigError, ShapeError
 from lamarl.shapes import Region, get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
-from lamarl.tasks.sensing import CellLattice, SensingRule, sense_dense
-from lamarl.tasks.sensing_kernel import sense_kernel
+from lamarl.tasks.sensing import CellLattice, SensingRule, random_keys, sense_dense, sense_grid
+from lamarl.tasks.sensing_kernel import sense_grid_kernel, sense_kernel
 
 
 def twins(cfg: AssemblyConfig, n_envs: int, seed: int, fast: str = "grid"):
-    """A task sensing with ``fast`` (grid or kernel) and one with torch's dense sensing, reset alike."""
+    """A task sensing with ``fast`` (grid, kernel or grid-kernel) and one with torch's dense sensing, reset
+    alike."""
     grid = AssemblyTask(cfg, n_envs=n_envs, sensing=fast)
     dense = AssemblyTask(cfg, n_envs=n_envs, sensing="dense")
-    assert (grid.lattice is not None) == (fast == "grid") and dense.lattice is None
+    assert (grid.lattice is not None) == fast.startswith("grid") and dense.lattice is None
     assert dense._sense_dense is sense_dense and (fast == "grid" or grid._sense_dense is sense_kernel)
+    assert grid._sense_grid is (sense_grid_kernel if fast == "grid-kernel" else sense_grid)
     return grid, dense, grid.reset(seed=seed)[0], dense.reset(seed=seed)[0]
 
 
@@ -48,7 +50,7 @@ def assert_same(grid: AssemblyTask, dense: AssemblyTask, obs_g, obs_d, where: st
         assert torch.equal(p.cell_window_dist, q.cell_window_dist), f"{where}: distances differ"
 
 
-@pytest.mark.parametrize("fast", ["grid", "kernel"])
+@pytest.mark.parametrize("fast", ["grid", "kernel", "grid-kernel"])
 @pytest.mark.parametrize("layout", ["official", "paper"])
 def test_grid_and_kernel_equal_dense_along_random_rollouts(layout, fast):
     cfg = AssemblyConfig(obs_layout=layout, shapes=("R", "L", "T", "plus", "O"), switch_every=15, max_steps=None)
@@ -69,7 +71,7 @@ def test_grid_and_kernel_equal_dense_along_random_rollouts(layout, fast):
     assert inside_seen > 0 and outside_seen > 0  # both branches of the nearest-cell search ran
 
 
-@pytest.mark.parametrize("fast", ["grid", "kernel"])
+@pytest.mark.parametrize("fast", ["grid", "kernel", "grid-kernel"])
 @pytest.mark.parametrize("layout", ["official", "paper"])
 def test_grid_and_kernel_equal_dense_for_states_drawn_anywhere(layout, fast):
     """Robots anywhere in the arena and packed on the shape (occupancy, crowded windows), several sizes."""
@@ -89,6 +91,34 @@ def test_grid_and_kernel_equal_dense_for_states_drawn_anywhere(layout, fast):
                 task.pos = pos.clone()
                 task.perception = task.perceive()
             assert_same(grid, dense, grid.observation(), dense.observation(), f"n={n} trial {trial}")
+
+
+@pytest.mark.parametrize("layout", ["official", "paper"])
+def test_the_grid_kernel_equals_torch_grid_to_the_last_bit(layout):
+    """Every field of the grid kernel's result, the window's distances included, is torch's grid result, on
+    a large swarm's shapes (robots inside, on the rim, far outside: the boundary search) and NaN robots."""
+    cfg = AssemblyConfig(n_robots=300, obs_layout=layout, shapes=("R", "W", "plus"), max_steps=None)
+    task = AssemblyTask(cfg, n_envs=3, sensing="grid")
+    task.reset(seed=5)
+    g = torch.Generator().manual_seed(5)
+    rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=layout, n_hc=cfg.n_hc)
+    half = cfg.physics.arena_half
+    for trial in range(4):
+        pick = torch.randint(0, 10**6, (3, 300), generator=g) % task.cell_valid.sum(1, keepdim=True)
+        pos = torch.gather(task.cells, 1, pick.unsqueeze(-1).expand(3, 300, 2))
+        pos = pos + (torch.rand(3, 300, 2, generator=g) - 0.5) * task.l_cell[:, None, None] * (1 + 3 * trial)
+        pos[:, :40] = (torch.rand(3, 40, 2, generator=g) * 2 - 1) * half  # anywhere, mostly far off the shape
+        if trial == 3:
+            pos[1, 7] = math.nan
+        keys = random_keys(g, 3, task.cells.shape[1], task.device) if layout == "paper" else None
+        args = (task.lattice, pos, task.grid_world, task.cells, task.cell_valid, task.l_cell, task.shape_index)
+        pose = (torch.cos(task.rotation), torch.sin(task.rotation), task.offset, rule, keys)
+        want, got = sense_grid(*args, *pose), sense_grid_kernel(*args, *pose)
+        for f in fields(want):
+            a, b = getattr(want, f.name), getattr(got, f.name)
+            assert a.shape == b.shape and a.dtype == b.dtype, f.name
+            assert torch.equal(a, b) or torch.equal(a.nan_to_num(-1.0), b.nan_to_num(-1.0)), f"{f.name}, trial {trial}"
+        assert bool((want.window_dist[:, :40].amin(-1) >= cfg.r_sense).any())  # the boundary search ran
 
 
 def test_a_shape_whose_cells_are_not_a_lattice_is_refused_by_grid_sensing():

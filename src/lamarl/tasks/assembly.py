@@ -70,6 +70,8 @@ from lamarl.tasks.sensing import (
 )
 
 ObsLayout = Literal["paper", "official"]
+#: how cells are sensed (AssemblyTask's ``sensing``)
+SENSING = ("auto", "grid", "dense", "kernel", "grid-kernel")
 InitMode = Literal["mixed", "arena", "cluster"]
 
 
@@ -210,12 +212,12 @@ class AssemblyTask:
 
     One ``torch.Generator`` (on the task's device) drives every random draw; ``reset(seed=s)`` reseeds it.
     ``sensing`` picks how cells are sensed (:mod:`lamarl.tasks.sensing`): ``"grid"``, a window of the shape's
-    lattice around each robot, ``"dense"``, every robot against every cell, or ``"kernel"``, the dense
-    sensing as compiled CPU loops (:mod:`lamarl.tasks.sensing_kernel`, numba). All three give the same
-    numbers. ``"auto"`` (the default) is grid where grid is faster (shapes of more than four windows of
-    cells: larger swarms than the default 30 robots), else the kernel on CPU where numba imports, else
-    dense. Grid cannot serve cells set by :meth:`set_cells` or ``r_avoid > r_sense``; those are sensed
-    densely (by the kernel where it is in use). ``pairs`` picks how robot pairs are found
+    lattice around each robot, ``"dense"``, every robot against every cell, or ``"kernel"`` and
+    ``"grid-kernel"``, the same as compiled CPU loops (:mod:`lamarl.tasks.sensing_kernel`, numba). All give
+    the same numbers. ``"auto"`` (the default) is grid where grid is faster (shapes of more than four
+    windows of cells: larger swarms than the default 30 robots), else dense; compiled on CPU where numba
+    imports. Grid cannot serve cells set by :meth:`set_cells` or ``r_avoid > r_sense``; those are sensed
+    densely (compiled where the grid was). ``pairs`` picks how robot pairs are found
     (:mod:`lamarl.sim.neighbours`): ``"dense"``, the pair matrix, or ``"list"``, a neighbour list of the
     robots within ``max(r_sense, 2 r_avoid)``; ``"auto"`` (the default) lists from 300 robots on.
     """
@@ -226,7 +228,7 @@ class AssemblyTask:
         n_envs: int = 1,
         device: str | torch.device = "cpu",
         reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
-        sensing: Literal["auto", "grid", "dense", "kernel"] = "auto",
+        sensing: Literal["auto", "grid", "dense", "kernel", "grid-kernel"] = "auto",
         pairs: Literal["auto", "dense", "list"] = "auto",
     ) -> None:
         self.config = config or AssemblyConfig()
@@ -257,26 +259,27 @@ class AssemblyTask:
         self._bank_offset = torch.tensor(
             [max(0.0, min(cfg.offset_range, half - r.radius - 0.05)) for r in self.regions], device=self.device
         )
-        if sensing not in ("auto", "grid", "dense", "kernel"):
-            raise ConfigError(f"sensing must be 'auto', 'grid', 'dense' or 'kernel', got {sensing!r}")
+        if sensing not in SENSING:
+            raise ConfigError(f"sensing must be one of {', '.join(map(repr, SENSING))}, got {sensing!r}")
         if pairs not in ("auto", "dense", "list"):
             raise ConfigError(f"pairs must be 'auto', 'dense' or 'list', got {pairs!r}")
         self.pairs = "list" if use_list(cfg.n_robots, pairs) else "dense"
         self.lattice = (
             CellLattice(self.regions, cfg.r_sense, cfg.r_avoid, self.device)
-            if sensing in ("auto", "grid") and cfg.r_avoid <= cfg.r_sense
+            if sensing in ("auto", "grid", "grid-kernel") and cfg.r_avoid <= cfg.r_sense
             else None
         )
+        self._sense_dense = self._dense_sensing(sensing)
+        self._sense_grid = self._grid_sensing(sensing)
         if (
             sensing == "auto"
             and self.lattice is not None
             and 4 * self.lattice.offsets.numel() > max(r.n_cell for r in self.regions)
         ):
-            # a window not much smaller than the shapes: testing every cell takes fewer, larger tensor ops
-            # (30 robots: 484 cells against 185 slots; dense 1.3x faster at one env, grid 1.3-1.8x at 1024
-            # envs; 1000 robots: grid 7-10x; benchmarks/bench_sim.py --sections sensing)
+            # a window not much smaller than the shapes: testing every cell is as fast (30 robots: 484 cells
+            # against 185 slots; compiled, dense 1.3x faster at one env, even at 1024 envs; 1000 robots: grid
+            # 4-8x; benchmarks/bench_sim.py --sections sensing)
             self.lattice = None
-        self._sense_dense = self._dense_sensing(sensing)
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
         E, N = n_envs, cfg.n_robots
@@ -385,10 +388,26 @@ class AssemblyTask:
         self.lattice = None
         self.perception = self.perceive()
 
+    def _grid_sensing(self, sensing: str) -> Callable[..., CellSensing]:
+        """The implementation of grid sensing: the compiled kernel (asked for, or ``auto`` on CPU where numba
+        imports), else torch's."""
+        wanted = sensing == "grid-kernel" or (sensing == "auto" and self.device.type == "cpu")
+        if not wanted:
+            return sense_grid
+        if self.device.type != "cpu":
+            raise ConfigError(f"sensing='grid-kernel' runs on the CPU; this task is on {self.device}")
+        try:
+            from lamarl.tasks.sensing_kernel import sense_grid_kernel
+        except Exception as err:  # numba missing, or failing to set up on this platform
+            if sensing == "grid-kernel":
+                raise ConfigError(f"sensing='grid-kernel' needs numba ({err}); use sensing='grid'") from err
+            return sense_grid
+        return sense_grid_kernel
+
     def _dense_sensing(self, sensing: str) -> Callable[..., CellSensing]:
         """The implementation of dense sensing: the compiled kernel (asked for, or ``auto`` on CPU where numba
         imports), else torch's."""
-        wanted = sensing == "kernel" or (sensing == "auto" and self.device.type == "cpu")
+        wanted = sensing in ("kernel", "grid-kernel") or (sensing == "auto" and self.device.type == "cpu")
         if not wanted:
             return sense_dense
         if self.device.type != "cpu":
@@ -542,7 +561,7 @@ class AssemblyTask:
             cells = self._sense_dense(pos, self.cells, self.cell_valid, self.l_cell, rule, keys)
         else:
             cos, sin = torch.cos(self.rotation), torch.sin(self.rotation)
-            cells = sense_grid(
+            cells = self._sense_grid(
                 self.lattice, pos, self.grid_world, self.cells, self.cell_valid, self.l_cell,
                 self.shape_index, cos, sin, self.offset, rule, keys,
             )  # fmt: skip

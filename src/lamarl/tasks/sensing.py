@@ -256,6 +256,27 @@ def to_world(local: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, offset: 
     return world + offset[:, None, :]
 
 
+def window_centres(
+    lattice: CellLattice,
+    pos: torch.Tensor,
+    l_cell: torch.Tensor,
+    shape_index: torch.Tensor,
+    cos: torch.Tensor,
+    sin: torch.Tensor,
+    offset: torch.Tensor,
+) -> torch.Tensor:
+    """``[E, N]`` flat lattice index of each robot's window centre: its lattice position, rounded, clamped
+    so that the window stays inside the padded tables (however far, or NaN, the robot is)."""
+    dx, dy = pos[..., 0] - offset[:, None, 0], pos[..., 1] - offset[:, None, 1]
+    u = (cos[:, None] * dx + sin[:, None] * dy) / l_cell[:, None]
+    v = (sin[:, None] * dx - cos[:, None] * dy) / l_cell[:, None]
+    origin, size = lattice.origin[shape_index], lattice.size[shape_index]
+    h = lattice.h
+    row = torch.round(v - origin[:, None, 1]).long().clamp(min=-h - 1).minimum(size[:, None, 0] + h)
+    col = torch.round(u - origin[:, None, 0]).long().clamp(min=-h - 1).minimum(size[:, None, 1] + h)
+    return (row + lattice.pad) * lattice.width + col + lattice.pad
+
+
 def sense_grid(
     lattice: CellLattice,
     pos: torch.Tensor,
@@ -274,16 +295,8 @@ def sense_grid(
     :meth:`CellLattice.world` for the envs' current shapes and poses (the task keeps it with its cells)."""
     r_avoid, r_sense = rule.r_avoid, rule.r_sense
     E, N, _ = pos.shape
-    G, w = grid_world.shape[1], lattice.width
-    # the robot's lattice position, rounded: the centre of its window
-    dx, dy = pos[..., 0] - offset[:, None, 0], pos[..., 1] - offset[:, None, 1]
-    u = (cos[:, None] * dx + sin[:, None] * dy) / l_cell[:, None]
-    v = (sin[:, None] * dx - cos[:, None] * dy) / l_cell[:, None]
-    origin, size = lattice.origin[shape_index], lattice.size[shape_index]
-    h = lattice.h
-    row = torch.round(v - origin[:, None, 1]).long().clamp(min=-h - 1).minimum(size[:, None, 0] + h)
-    col = torch.round(u - origin[:, None, 0]).long().clamp(min=-h - 1).minimum(size[:, None, 1] + h)
-    centre = (row + lattice.pad) * w + col + lattice.pad  # [E, N]
+    G = grid_world.shape[1]
+    centre = window_centres(lattice, pos, l_cell, shape_index, cos, sin, offset)  # [E, N]
     flat = (centre.unsqueeze(-1) + lattice.offsets).view(E, -1)  # [E, N*S]
     S = lattice.offsets.numel()
     ids = lattice.lut.view(-1)[flat + (shape_index * G).unsqueeze(-1)].view(E, N, S)
