@@ -7,7 +7,8 @@ import torch
 
 from lamarl.controllers import MeanShiftController
 from lamarl.evaluate import boundary_cells, collision_places
-from lamarl.sim.neighbours import pair_values, use_list, within_radius
+from lamarl.sim.neighbours import pair_values, use_list, within_radius, within_radius_torch
+from lamarl.sim.neighbours_kernel import within_radius_kernel
 from lamarl.sim.physics import PhysicsConfig, contact_forces
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
@@ -33,10 +34,11 @@ def random_swarm(E: int, N: int, extent: float, seed: int) -> torch.Tensor:
     return pos
 
 
+@pytest.mark.parametrize("impl", [within_radius_torch, within_radius_kernel])
 @pytest.mark.parametrize("radius", [0.07, 0.4, 1.3])
-def test_the_list_holds_exactly_the_robots_within_the_radius_nearest_first(radius):
+def test_the_list_holds_exactly_the_robots_within_the_radius_nearest_first(radius, impl):
     pos = random_swarm(3, 200, 2.4, seed=int(radius * 100))
-    ids, dist = within_radius(pos, radius, 2.4)
+    ids, dist = impl(pos, radius, 2.4)
     truth = brute_force(pos, radius)
     for e in range(3):
         for i in range(200):
@@ -45,6 +47,21 @@ def test_the_list_holds_exactly_the_robots_within_the_radius_nearest_first(radiu
     assert bool((dist[..., 1:] >= dist[..., :-1]).all())  # sorted, padding (inf) last
     assert bool(torch.isinf(dist[ids < 0]).all()) and bool(torch.isfinite(dist[ids >= 0]).all())
     assert ids.shape[-1] == max(len(s) for env in truth for s in env)  # as wide as the fullest robot needs
+
+
+@pytest.mark.parametrize("radius", [0.07, 0.4])
+def test_the_compiled_list_equals_torchs_but_for_the_last_bit_of_a_distance(radius):
+    """The same partners in the same order (torch's vectorised square root differs from a correctly rounded
+    one by one unit in the last place for some values); NaN robots have no partners and are no one's."""
+    pos = random_swarm(4, 300, 2.4, seed=7)
+    pos[1, 3] = float("nan")
+    (ids_t, d_t), (ids_k, d_k) = within_radius_torch(pos, radius, 2.4), within_radius_kernel(pos, radius, 2.4)
+    assert torch.equal(ids_t, ids_k)
+    torch.testing.assert_close(d_k, d_t, rtol=2e-7, atol=0)
+    assert (ids_k[1, 3] < 0).all() and not (ids_k[1] == 3).any()
+    assert within_radius(pos, radius, 2.4)[0].shape == ids_k.shape  # the CPU default is the kernel
+    with pytest.raises(TypeError, match="float32"):
+        within_radius_kernel(pos.double(), radius, 2.4)
 
 
 def test_a_lonely_robot_gets_an_empty_list_and_values_follow_the_ids():
@@ -139,10 +156,12 @@ def test_robots_on_cell_boundaries_at_the_radius_are_found(extent, radius):
     jitter = (torch.rand(1, n, 2, generator=g) - 0.5) * 4e-6
     pos = -extent + k * radius + jitter
     pos[0, n // 2 :] = pos[0, : n // 2] + torch.tensor([radius * (1 - 1e-6), 0.0])  # partners just within
-    ids, _ = within_radius(pos, radius, extent)
     truth = brute_force(pos, radius)
-    missed = sum(len(truth[0][i] - set(ids[0, i].tolist())) for i in range(n))
-    assert missed == 0 and sum(len(s) for s in truth[0]) >= n // 2
+    for impl in (within_radius_torch, within_radius_kernel):
+        ids, _ = impl(pos, radius, extent)
+        missed = sum(len(truth[0][i] - set(ids[0, i].tolist())) for i in range(n))
+        assert missed == 0, impl.__name__
+    assert sum(len(s) for s in truth[0]) >= n // 2
 
 
 @pytest.mark.slow

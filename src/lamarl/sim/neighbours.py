@@ -13,6 +13,8 @@ matrix of small swarms (``torch.cdist``) may differ from it in the last bits.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 # below this many robots the pair matrix is cheaper; the list makes Mean-shift's closed loop in one env
@@ -32,8 +34,26 @@ def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torc
 
     ``pos`` ``[E, N, 2]``; robots are expected inside ``[-extent, extent]^2``. A robot outside it still
     gets correct neighbours: the outermost cells take it. Returns ``ids`` ``[E, N, K]`` (long, -1
-    padded) and ``dist`` ``[E, N, K]`` (m, inf padded), with K >= 1.
+    padded) and ``dist`` ``[E, N, K]`` (m, inf padded), with K >= 1. On the CPU the compiled loops of
+    :mod:`lamarl.sim.neighbours_kernel` find them (4-20x faster), elsewhere torch.
     """
+    kernel = _kernel() if pos.device.type == "cpu" and pos.dtype == torch.float32 else None
+    if kernel is not None:
+        return kernel(pos, radius, extent)
+    return within_radius_torch(pos, radius, extent)
+
+
+@functools.cache
+def _kernel():
+    try:
+        from lamarl.sim.neighbours_kernel import within_radius_kernel
+    except Exception:  # numba missing, or failing to set up on this platform: torch's loops serve
+        return None
+    return within_radius_kernel
+
+
+def within_radius_torch(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`within_radius` in tensor operations (any device)."""
     E, N, _ = pos.shape
     dev = pos.device
     # cells per axis, each a little wider than the radius: float32 rounding of a cell index can then never

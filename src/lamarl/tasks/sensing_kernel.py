@@ -18,22 +18,13 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 import torch
 
+from lamarl.jit import jit as _jit
 from lamarl.tasks.sensing import CellLattice, CellSensing, SensingRule, window_centres
 
 _f32 = np.float32
-
-
-def _jit(function):
-    """Compiled, cached on disk where numba finds a writable place (next to this file, ~/.cache, or
-    NUMBA_CACHE_DIR); compiled in memory where it finds none (a read-only install without a home)."""
-    try:
-        return numba.njit(cache=True, nogil=True)(function)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(nogil=True)(function)
 
 
 @_jit
