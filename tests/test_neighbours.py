@@ -49,19 +49,31 @@ def test_the_list_holds_exactly_the_robots_within_the_radius_nearest_first(radiu
     assert ids.shape[-1] == max(len(s) for env in truth for s in env)  # as wide as the fullest robot needs
 
 
-@pytest.mark.parametrize("radius", [0.07, 0.4])
-def test_the_compiled_list_equals_torchs_but_for_the_last_bit_of_a_distance(radius):
-    """The same partners in the same order (torch's vectorised square root differs from a correctly rounded
-    one by one unit in the last place for some values); NaN robots have no partners and are no one's."""
-    pos = random_swarm(4, 300, 2.4, seed=7)
-    pos[1, 3] = float("nan")
-    (ids_t, d_t), (ids_k, d_k) = within_radius_torch(pos, radius, 2.4), within_radius_kernel(pos, radius, 2.4)
-    assert torch.equal(ids_t, ids_k)
-    torch.testing.assert_close(d_k, d_t, rtol=2e-7, atol=0)
-    assert (ids_k[1, 3] < 0).all() and not (ids_k[1] == 3).any()
-    assert within_radius(pos, radius, 2.4)[0].shape == ids_k.shape  # the CPU default is the kernel
+def test_the_compiled_list_equals_torchs():
+    """The same partners, distances and order: on random swarms with clumps, on a lattice and with
+    coincident robots (ties, nearest first by robot id), with a NaN robot (no partners, no one's partner),
+    a robot so far that its distances overflow, and pairs exactly at a radius that torch's square root
+    rounds down to (a correctly rounded one would not)."""
+    cases = [(random_swarm(4, 300, 2.4, seed=s), r) for s in (60, 67, 141) for r in (0.07, 0.4)]
+    lattice = torch.stack(torch.meshgrid(torch.arange(12.0), torch.arange(12.0), indexing="ij"), -1)
+    cases += [(lattice.reshape(1, -1, 2) * 0.1 - 0.5, 0.1), (torch.zeros(2, 10, 2), 0.4)]
+    cases += [(torch.tensor([[[0.0, 0.0], [0.052926868200302124, 0.1756916046142578]]]), 0.1834905743598938)]
+    far = torch.tensor([[[0.0, 0.0], [1e30, 0.0], [0.1, 0.0]]])
+    cases += [(far, float("inf"))]
+    nan = random_swarm(2, 50, 2.4, seed=3)
+    nan[1, 3] = float("nan")
+    cases += [(nan, 0.4)]
+    for k, (pos, radius) in enumerate(cases):
+        (ids_t, d_t), (ids_k, d_k) = within_radius_torch(pos, radius, 2.4), within_radius_kernel(pos, radius, 2.4)
+        assert torch.equal(ids_t, ids_k) and torch.equal(d_t, d_k), f"case {k}"
+        assert torch.equal(within_radius(pos, radius, 2.4)[0], ids_k)  # the CPU default is the kernel
+    assert ids_k[1, 3].tolist() == [-1] * ids_k.shape[-1] and not (ids_k[1] == 3).any()  # the NaN robot
+    assert within_radius_kernel(torch.zeros(1, 10, 2), 0.4, 2.4)[0][0, 0].tolist() == list(range(1, 10))
+    assert within_radius_kernel(far, float("inf"), 2.4)[0][0].tolist() == [[2], [-1], [0]]
     with pytest.raises(TypeError, match="float32"):
-        within_radius_kernel(pos.double(), radius, 2.4)
+        within_radius_kernel(far.double(), 0.4, 2.4)
+    with pytest.raises(ValueError, match="extent"):
+        within_radius(far, 0.4, 0.0)
 
 
 def test_a_lonely_robot_gets_an_empty_list_and_values_follow_the_ids():

@@ -196,3 +196,5 @@ def test_the_kernel_takes_nan_distances_as_torch_does_and_refuses_bad_keys():
         sense_kernel(*args, paper, keys=None)
     with pytest.raises(ValueError, match="int64 keys of shape"):
         sense_kernel(*args, paper, keys=torch.zeros(1, 2, dtype=torch.int64))
+    with pytest.raises(ValueError, match="non-negative int64 keys"):  # they would turn the pick around
+        sense_kernel(*args, paper, keys=torch.tensor([[0, -5, 3]]))

@@ -37,6 +37,8 @@ def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torc
     padded) and ``dist`` ``[E, N, K]`` (m, inf padded), with K >= 1. On the CPU the compiled loops of
     :mod:`lamarl.sim.neighbours_kernel` find them (4-20x faster), elsewhere torch.
     """
+    if not extent > 0:
+        raise ValueError(f"extent must be > 0, got {extent}")
     kernel = _kernel() if pos.device.type == "cpu" and pos.dtype == torch.float32 else None
     if kernel is not None:
         return kernel(pos, radius, extent)
@@ -84,10 +86,15 @@ def within_radius_torch(pos: torch.Tensor, radius: float, extent: float) -> tupl
     delta = other - pos.unsqueeze(2)
     dist = torch.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
     self_id = torch.arange(N, device=dev).view(1, N, 1)
-    ok &= (cand != self_id) & (dist <= radius)
-    dist = torch.where(ok, dist, torch.full_like(dist, float("inf")))
+    ok &= (cand != self_id) & (dist <= radius) & torch.isfinite(dist)
     K = max(1, int(ok.sum(-1).max()))
-    dist, pick = torch.topk(dist, K, dim=-1, largest=False)  # nearest first, the padding last
+    dist = torch.where(ok, dist, torch.full_like(dist, float("inf")))
+    # nearest first, ties by robot id, the padding last: a stable sort by distance of the candidates in id
+    # order (top-k has no tie rule, and coincident robots or a lattice of them tie)
+    by_id = torch.argsort(torch.where(ok, cand, torch.full_like(cand, N)), dim=-1, stable=True)
+    dist, cand = torch.gather(dist, -1, by_id), torch.gather(cand, -1, by_id)
+    dist, pick = torch.sort(dist, dim=-1, stable=True)
+    dist, pick = dist[..., :K], pick[..., :K]
     ids = torch.where(torch.isfinite(dist), torch.gather(cand, -1, pick), torch.full_like(pick, -1))
     return ids, dist
 

@@ -411,12 +411,12 @@ class AssemblyTask:
         if not wanted:
             return sense_dense
         if self.device.type != "cpu":
-            raise ConfigError(f"sensing='kernel' runs on the CPU; this task is on {self.device}")
+            raise ConfigError(f"sensing={sensing!r} runs on the CPU; this task is on {self.device}")
         try:
             from lamarl.tasks.sensing_kernel import sense_kernel
         except Exception as err:  # numba missing, or failing to set up on this platform
-            if sensing == "kernel":
-                raise ConfigError(f"sensing='kernel' needs numba ({err}); use sensing='dense'") from err
+            if sensing != "auto":
+                raise ConfigError(f"sensing={sensing!r} needs numba ({err}); use sensing='dense'") from err
             return sense_dense
         return sense_kernel
 

@@ -3,9 +3,9 @@
 forty tensor passes over ``[E, N, C]`` (dense) or ``[E, N, W]`` (the grid's window).
 
 The loops leave square roots to torch: one kernel writes squared distances, ``torch.sqrt_`` turns them into
-distances, so that they are the very numbers the torch paths compute (torch's vectorised float32 square root
-is not always correctly rounded, a scalar one is: they differ in the last bit for about 1 value in 200), and
-the next kernel makes every decision from them: nearest cell, inside, occupancy, and the listed cells of
+distances, so that they are the very numbers the torch paths compute (torch's float32 square root is not
+always correctly rounded, numba's is: they differ in the last bit for about 1 value in 200), and the next
+kernel makes every decision from them: nearest cell, inside, occupancy, and the listed cells of
 both layouts. Thresholds are compared in float32, as torch compares a float32 tensor with a Python number.
 ``tests/test_sensing.py`` checks the equality on random rollouts of both layouts.
 
@@ -111,8 +111,10 @@ def _check(pos, cells, l_cell, rule: SensingRule, keys) -> None:
     E, C = pos.shape[0], cells.shape[1]
     if pos.dtype != torch.float32 or cells.dtype != torch.float32 or l_cell.dtype != torch.float32:
         raise TypeError("the sensing kernels compute in float32: pos, cells and l_cell must be float32")
-    if rule.layout == "paper" and (keys is None or tuple(keys.shape) != (E, C) or keys.dtype != torch.int64):
-        raise ValueError(f"the paper layout needs int64 keys of shape {(E, C)} (random_keys)")
+    if rule.layout == "paper" and (
+        keys is None or tuple(keys.shape) != (E, C) or keys.dtype != torch.int64 or bool((keys < 0).any())
+    ):
+        raise ValueError(f"the paper layout needs non-negative int64 keys of shape {(E, C)} (random_keys)")
 
 
 def _keys(keys: torch.Tensor | None) -> np.ndarray:
@@ -176,14 +178,11 @@ def _window_squared(pos, centre, shape_index, lut, offsets, grid_world, ids, out
 
 
 @_jit
-def _window_nearest(d, ids, r_sense, pos, cells, shape_index, boundary_ids, near_d, target, far, far_sq):
-    """The nearest cell in each robot's window; robots that sense no cell (``far``, in (e, n) order) get
-    their squared distances to the shape's boundary cells in ``far_sq`` rows. Returns the number of them."""
+def _window_nearest(d, ids, r_sense, near_d, target, far):
+    """The nearest cell in each robot's window; returns how many robots sense no cell (``far``)."""
     E, N, W = d.shape
-    B = boundary_ids.shape[1]
     n_far = 0
     for e in range(E):
-        s = shape_index[e]
         for n in range(N):
             best, slot = _f32(np.inf), 0
             for w in range(W):
@@ -193,18 +192,29 @@ def _window_nearest(d, ids, r_sense, pos, cells, shape_index, boundary_ids, near
             near_d[e, n] = best
             target[e, n] = ids[e, n, slot]
             far[e, n] = best >= r_sense
+            n_far += far[e, n]
+    return n_far
+
+
+@_jit
+def _boundary_squared(far, pos, cells, shape_index, boundary_ids, out):
+    """Squared distances of the far robots, in (e, n) order, to their shape's boundary cells (inf padded)."""
+    E, N = far.shape
+    row = 0
+    for e in range(E):
+        s = shape_index[e]
+        for n in range(N):
             if far[e, n]:
                 px, py = pos[e, n, 0], pos[e, n, 1]
-                for b in range(B):
+                for b in range(boundary_ids.shape[1]):
                     c = boundary_ids[s, b]
                     if c >= 0:
                         dx = cells[e, c, 0] - px
                         dy = cells[e, c, 1] - py
-                        far_sq[n_far, b] = dx * dx + dy * dy
+                        out[row, b] = dx * dx + dy * dy
                     else:
-                        far_sq[n_far, b] = _f32(np.inf)
-                n_far += 1
-    return n_far
+                        out[row, b] = _f32(np.inf)
+                row += 1
 
 
 @_jit
@@ -270,7 +280,7 @@ def sense_grid_kernel(
     keys: torch.Tensor | None = None,
 ) -> CellSensing:
     """:func:`~lamarl.tasks.sensing.sense_grid` on CPU tensors, same arguments, same result: the window's
-    centres in torch (the same float32 rounding), everything after in three compiled passes."""
+    centres in torch (the same float32 rounding), everything after in compiled passes."""
     E, N, _ = pos.shape
     C, m = cells.shape[1], rule.n_hc
     _check(pos, cells, l_cell, rule, keys)
@@ -288,13 +298,11 @@ def sense_grid_kernel(
     near_d = torch.empty(E, N, dtype=torch.float32)
     target = torch.empty(E, N, dtype=torch.long)
     far = torch.empty(E, N, dtype=torch.bool)
-    far_sq = torch.empty(E * N, boundary_np.shape[1], dtype=torch.float32)
     f32 = np.float32
-    n_far = _window_nearest(
-        d.numpy(), ids.numpy(), f32(rule.r_sense), pos_np, cells_np, shape_np, boundary_np,
-        near_d.numpy(), target.numpy(), far.numpy(), far_sq.numpy(),
-    )  # fmt: skip
-    far_d = torch.sqrt_(far_sq[:n_far])  # the rows the torch path computes, in the same [F, B] layout
+    n_far = _window_nearest(d.numpy(), ids.numpy(), f32(rule.r_sense), near_d.numpy(), target.numpy(), far.numpy())
+    far_d = torch.empty(n_far, boundary_np.shape[1], dtype=torch.float32)
+    _boundary_squared(far.numpy(), pos_np, cells_np, shape_np, boundary_np, far_d.numpy())
+    torch.sqrt_(far_d)
     inside = torch.empty(E, N, dtype=torch.bool)
     occupied = torch.empty(E, C, dtype=torch.bool)
     obs_ids = torch.empty(E, N, m, dtype=torch.long)
