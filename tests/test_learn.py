@@ -82,6 +82,8 @@ def test_presets_and_methods():
     tuned = tiny()  # the default
     assert tuned.preset == "tuned" and (tuned.alpha, tuned.gamma, tuned.noise_start) == (0.25, 0.95, 0.9)
     assert (tuned.epsilon, tuned.alpha_warmup) == (0.6, 0.15)  # the paper's exploration rate, the authors' warm-up
+    assert tuned.obs_norm and not official.obs_norm and not paper.obs_norm
+    assert TrainConfig().episodes == 1000 and TrainConfig(preset="paper").episodes == 3000
     assert tuned.task.function_r_avoid == 0.13 and tuned.task.r_avoid == 0.1  # collisions still counted at 0.2 m
     assert official.task.function_r_avoid is None and official.alpha == 0.015
     from lamarl.tasks.assembly import AssemblyConfig
@@ -133,9 +135,9 @@ def test_action_scale_bounds_exploration_and_the_policy_file(tmp_path):
 
 @pytest.mark.parametrize("layout", ["paper", "official"])
 def test_observation_normalisation_divides_by_physical_ranges_and_travels_in_the_policy_file(tmp_path, layout):
-    """``obs_norm`` feeds actor and critic observation / range (one range per component, in the task's
-    layout); the saved policy divides the same way when loaded, and is an ordinary policy otherwise."""
-    trainer = Trainer(tiny(obs_norm=True, obs_layout=layout), tmp_path / "n")
+    """``obs_norm`` (the tuned preset's) feeds actor and critic observation / range (one range per component,
+    in the task's layout); the saved policy divides the same way when loaded; without it no range is saved."""
+    trainer = Trainer(tiny(obs_layout=layout), tmp_path / "n")  # on in the tuned preset
     task_cfg = trainer.cfg.task
     ranges = torch.tensor(task_cfg.observation_ranges())
     assert ranges.shape == (task_cfg.obs_dim,)
@@ -151,9 +153,9 @@ def test_observation_normalisation_divides_by_physical_ranges_and_travels_in_the
     torch.testing.assert_close(trainer.learner.actor(x), actor(x))
     q = trainer.learner.critic
     torch.testing.assert_close(q(x, actor(x)), q.net(torch.cat([x / ranges, actor(x)], -1)).squeeze(-1))
-    Trainer(tiny(), tmp_path / "d").run()
-    default_actor, default_header = load_policy_file(tmp_path / "d" / "policy.pt")
-    assert "obs_ranges" not in default_header and "obs_ranges" not in default_actor.state_dict()
+    Trainer(tiny(obs_norm=False), tmp_path / "d").run()  # the paper's and the authors' raw observation
+    raw_actor, raw_header = load_policy_file(tmp_path / "d" / "policy.pt")
+    assert "obs_ranges" not in raw_header and "obs_ranges" not in raw_actor.state_dict()
 
 
 class NaNRewardBundle:
@@ -358,9 +360,10 @@ def test_presets_are_the_documented_values_and_explicit_fields_win():
     assert official["gamma"] == 0.95 and paper["gamma"] == 0.99 and official["obs_layout"] == "official"
     assert (official["epsilon"], paper["epsilon"]) == (0.1, 0.6)
     # tuned = the authors' code + a ~17x prior weight + the functions' 1.3 r_avoid safety margin + the paper's
-    # exploration rate
+    # exploration rate + normalised observations + 1000 episodes
     changed = {k for k in tuned if tuned[k] != official.get(k)}
-    assert changed == {"alpha", "function_margin", "epsilon"} and tuned["function_margin"] == 1.3
+    assert changed == {"alpha", "function_margin", "epsilon", "obs_norm", "episodes"}
+    assert tuned["function_margin"] == 1.3 and tuned["obs_norm"] and tuned["episodes"] == 1000
     assert (tuned["alpha"], tuned["epsilon"]) == (0.25, paper["epsilon"])
     cfg = TrainConfig(preset="paper", gamma=0.9)
     assert cfg.gamma == 0.9 and cfg.epsilon == 0.6 and cfg.task.obs_layout == "paper"

@@ -1,7 +1,8 @@
 """The one source of a training run's settings: every field, its unit, its default and its presets.
 
 A field's default is the ``tuned`` preset's value (the default preset: the authors' code with a 1.3 r_avoid
-margin in the functions, a stronger prior weight and the paper's exploration rate; docs/study_collisions.md).
+margin in the functions, a stronger prior weight, the paper's exploration rate, normalised observations and
+1000 episodes; docs/study_collisions.md).
 Where the paper or the authors' code use another value, the field carries it as ``paper=`` / ``authors=``; the ``paper`` and ``official`` presets apply those values
 to every field the user did not set. The command line reads its defaults and help from here.
 """
@@ -40,7 +41,12 @@ class TrainConfig(BaseModel):
     )
     preset: Preset = Field("tuned", description="tuned (default) | official (the authors' code) | paper (its text)")
     episodes: int = setting(
-        3000, "training episodes (one swarm for episode_length steps)", paper=3000, authors=3000, ge=1
+        1000,
+        "training episodes (one swarm for episode_length steps); tuned: 1000, where the periodic evaluation "
+        "peaks (longer runs lose coverage, docs/study_collisions.md round 8)",
+        paper=3000,
+        authors=3000,
+        ge=1,
     )
     episode_length: int = setting(200, "steps per episode (dt = 0.1 s: 20 s)", paper=200, authors=200, ge=1)
     envs: int = Field(8, ge=1, description="environments simulated in parallel (the authors': 1)")
@@ -123,9 +129,9 @@ class TrainConfig(BaseModel):
         authors="official",
     )
     obs_norm: bool = setting(
-        False,
+        True,
         "divide each observation component by its physical range (arena half-width, r_sense, v_max) before "
-        "actor and critic; neither the paper nor the authors' code do",
+        "actor and critic; neither the paper nor the authors' code do (tuned: on)",
         paper=False,
         authors=False,
     )
