@@ -549,7 +549,8 @@ def meanshift_rlt():
 @pytest.mark.parametrize("name", ["shipped", "shipped-authors"])
 def test_shipped_policy_quality_floor(name, meanshift_rlt):
     """A regression of the shipped policies cannot land silently. Margins hold on any machine: measured here
-    (docs/study_collisions.md) the policies reach ~0.85 of Mean-shift's M1 and no collision once assembled."""
+    (docs/study_collisions.md) the policies reach 0.93-0.94 of Mean-shift's M1 on R, L, T, 0-0.02 colliding
+    pairs per step once assembled and 1.3-1.9 over the whole run."""
     import lamarl
     from lamarl.evaluate import average_row
 
@@ -558,9 +559,9 @@ def test_shipped_policy_quality_floor(name, meanshift_rlt):
         lambda task: policy, ["R", "L", "T"], policy.task_config, steps=300, seed=0, n_envs=2
     )
     avg = average_row(results)
-    assert avg.m1_mean >= 0.75 * meanshift_rlt.m1_mean
-    assert avg.collisions_per_step_last_100 <= 0.5  # assembled: at most one colliding pair in two steps
-    assert avg.collisions_per_step <= 6.0  # entry included (Mean-shift: ~1.5)
+    assert avg.m1_mean >= 0.85 * meanshift_rlt.m1_mean
+    assert avg.collisions_per_step_last_100 <= 0.2  # assembled: at most one colliding pair in five steps
+    assert avg.collisions_per_step <= 4.0  # entry included (Mean-shift: ~1)
 
 
 @pytest.mark.parametrize("name", ["shipped-mdr", "shipped-airl"])
