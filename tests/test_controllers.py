@@ -137,8 +137,12 @@ def test_meanshift_exploration_ignores_own_occupancy():
 
 
 @pytest.mark.parametrize("r_avoid", [None, 0.5])  # the equality radius (inside the window) and one beyond r_sense
-def test_meanshift_over_the_sensing_window_equals_meanshift_over_all_cells(r_avoid):
-    """Grid sensing hands Mean-shift a window of cells per robot; its command is the one over every cell."""
+def test_meanshift_over_the_sensing_window_equals_meanshift_over_all_cells(r_avoid, monkeypatch):
+    """Grid sensing hands Mean-shift a window of cells per robot; its command is the one over every cell
+    (torch's sums on both sides here; the compiled sums are checked against them below)."""
+    import lamarl.controllers.meanshift as meanshift
+
+    monkeypatch.setattr(meanshift, "_compiled", lambda: None)  # the torch path, as at the default 30 robots
     cfg = AssemblyConfig(shapes=("R", "plus"), obs_layout="official")
     ctrl = MeanShiftController(MeanShiftConfig(r_avoid=r_avoid))
     grid, dense = AssemblyTask(cfg, n_envs=3, sensing="grid"), AssemblyTask(cfg, n_envs=3, sensing="dense")
@@ -149,6 +153,34 @@ def test_meanshift_over_the_sensing_window_equals_meanshift_over_all_cells(r_avo
         action = ctrl(dense)
         grid.step(action), dense.step(action)  # the same states on both sides
     assert grid.perception.cell_window_ids.shape[-1] < grid.cells.shape[1]  # a window, not every cell
+
+
+def test_meanshift_compiled_sums_equal_torchs_on_large_swarms(monkeypatch):
+    """Large swarms' grid windows get the compiled exploration sums; they are torch's up to float32 rounding
+    (torch's kernel weights 0.5 (1 + cos) lose digits near the kernel's edge, the compiled ones, in float64,
+    do not), and the 30-robot default (every cell in the window) keeps torch's own."""
+    import lamarl.controllers.meanshift as meanshift
+
+    task = AssemblyTask(AssemblyConfig(n_robots=300, shapes=("R", "W"), max_steps=None), n_envs=2)
+    task.reset(seed=1)
+    ctrl = MeanShiftController()
+    for _ in range(40):  # entering, packed and spreading robots
+        task.step(ctrl(task))
+    assert task.perception.cell_window_ids.shape[-1] < task.cells.shape[1]
+    compiled = ctrl.desired_velocity(task.state)
+    calls = []
+    real = meanshift._compiled()
+    monkeypatch.setattr(meanshift, "_compiled", lambda: calls.append(1) or None)
+    torch_sums = ctrl.desired_velocity(task.state)
+    close(compiled, torch_sums, atol=2e-3)  # |u| up to ~20 m/s before saturation
+    assert float((compiled - torch_sums).abs().median()) < 1e-5
+    assert calls and real is not None
+    small = AssemblyTask(AssemblyConfig(shapes=("R",)), n_envs=1)
+    small.reset(seed=0)
+    calls.clear()
+    monkeypatch.setattr(meanshift, "_compiled", lambda: calls.append(1) or real)
+    ctrl.desired_velocity(small.state)
+    assert not calls  # dense window: not even asked
 
 
 def test_meanshift_avoidance():

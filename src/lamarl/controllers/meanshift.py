@@ -35,6 +35,8 @@ Adaptation (stated, not hidden):
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -77,6 +79,16 @@ def _cells_around(state: StateView, r_cover: float) -> tuple[torch.Tensor, torch
     return ids.expand_as(d), d
 
 
+@functools.cache
+def _compiled():
+    """The compiled exploration sums, or None where numba does not import (torch's sums serve)."""
+    try:
+        from lamarl.controllers.meanshift_kernel import exploration_means
+    except Exception:
+        return None
+    return exploration_means
+
+
 class MeanShiftController:
     def __init__(self, config: MeanShiftConfig | None = None) -> None:
         self.config = config or MeanShiftConfig()
@@ -84,7 +96,7 @@ class MeanShiftController:
     def desired_velocity(self, state: StateView) -> torch.Tensor:
         """Mean-shift's velocity command ``u`` [E, N, 2] (m/s), before saturation."""
         g, p = self.config, state.perception
-        pos, vel = state.position, state.velocity
+        pos = state.position
         # entering
         to_q = p.target_cell - pos
         dist_q = to_q.norm(dim=-1, keepdim=True)
@@ -94,6 +106,11 @@ class MeanShiftController:
         r_avoid = equality_r_avoid(state, g.r_avoid)
         ids, d_c = _cells_around(state, float(r_avoid.max()))  # [E, N, W]
         E, C = state.cells.shape[:2]
+        compiled = _compiled() if pos.device.type == "cpu" and ids.shape[-1] < C else None
+        if compiled is not None:  # a grid window (large swarms): one compiled pass, not ~20 tensor passes
+            m_fill, m_exp = compiled(ids, d_c, state.cells, pos, r_avoid, state.r_sense)
+            avoid, consensus = self._interaction(state, r_avoid)
+            return v_ent + (g.k_fill * m_fill + g.k_explore * m_exp) + avoid + consensus
         safe = ids.clamp_min(0)
         rel_c = state.cells.reshape(-1, 2)[safe + (torch.arange(E, device=pos.device) * C).view(E, 1, 1)]
         rel_c = rel_c - pos.unsqueeze(2)  # [E, N, W, 2]
@@ -107,11 +124,16 @@ class MeanShiftController:
         m_fill = (rho.unsqueeze(-1) * rel_c).sum(2) / rho.sum(-1, keepdim=True).clamp_min(1e-12)
         m_exp = (rho_free.unsqueeze(-1) * rel_c).sum(2) / rho_free.sum(-1, keepdim=True).clamp_min(1e-12)
         v_exp = g.k_fill * m_fill + g.k_explore * m_exp
-        # interaction
+        avoid, consensus = self._interaction(state, r_avoid)
+        return v_ent + v_exp + avoid + consensus
+
+    def _interaction(self, state: StateView, r_avoid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Avoidance of the robots closer than 2 r_avoid, and velocity consensus with those within r_sense."""
+        g, pos, vel = self.config, state.position, state.velocity
         ids, d = pairs_within(state, max(state.r_sense, 2.0 * float(r_avoid.max())))
         avoid = spring_repulsion(pos, pair_values(pos, ids), d, 2.0 * r_avoid, g.k_avoid, unit=True, eps=1e-6)
         consensus = velocity_consensus(vel, pair_values(vel, ids), d <= state.r_sense, g.k_consensus)
-        return v_ent + v_exp + avoid + consensus
+        return avoid, consensus
 
     def __call__(self, task: Task) -> torch.Tensor:
         state = task.state
