@@ -269,8 +269,8 @@ class AssemblyTask:
             if sensing in ("auto", "grid", "grid-kernel") and cfg.r_avoid <= cfg.r_sense
             else None
         )
-        self._sense_dense = self._dense_sensing(sensing)
-        self._sense_grid = self._grid_sensing(sensing)
+        self._sense_dense = self._compiled_or(sensing, ("kernel", "grid-kernel"), sense_dense, "sense_kernel")
+        self._sense_grid = self._compiled_or(sensing, ("grid-kernel",), sense_grid, "sense_grid_kernel")
         if (
             sensing == "auto"
             and self.lattice is not None
@@ -388,37 +388,20 @@ class AssemblyTask:
         self.lattice = None
         self.perception = self.perceive()
 
-    def _grid_sensing(self, sensing: str) -> Callable[..., CellSensing]:
-        """The implementation of grid sensing: the compiled kernel (asked for, or ``auto`` on CPU where numba
-        imports), else torch's."""
-        wanted = sensing == "grid-kernel" or (sensing == "auto" and self.device.type == "cpu")
-        if not wanted:
-            return sense_grid
-        if self.device.type != "cpu":
-            raise ConfigError(f"sensing='grid-kernel' runs on the CPU; this task is on {self.device}")
-        try:
-            from lamarl.tasks.sensing_kernel import sense_grid_kernel
-        except Exception as err:  # numba missing, or failing to set up on this platform
-            if sensing == "grid-kernel":
-                raise ConfigError(f"sensing='grid-kernel' needs numba ({err}); use sensing='grid'") from err
-            return sense_grid
-        return sense_grid_kernel
-
-    def _dense_sensing(self, sensing: str) -> Callable[..., CellSensing]:
-        """The implementation of dense sensing: the compiled kernel (asked for, or ``auto`` on CPU where numba
-        imports), else torch's."""
-        wanted = sensing in ("kernel", "grid-kernel") or (sensing == "auto" and self.device.type == "cpu")
-        if not wanted:
-            return sense_dense
+    def _compiled_or(self, sensing: str, asks: tuple[str, ...], torch_impl, kernel: str) -> Callable[..., CellSensing]:
+        """``kernel`` of :mod:`lamarl.tasks.sensing_kernel` where ``sensing`` asks for it (one of ``asks``) or
+        is ``auto`` on CPU and numba imports; else ``torch_impl``."""
+        if not (sensing in asks or (sensing == "auto" and self.device.type == "cpu")):
+            return torch_impl
         if self.device.type != "cpu":
             raise ConfigError(f"sensing={sensing!r} runs on the CPU; this task is on {self.device}")
         try:
-            from lamarl.tasks.sensing_kernel import sense_kernel
+            from lamarl.tasks import sensing_kernel
         except Exception as err:  # numba missing, or failing to set up on this platform
             if sensing != "auto":
-                raise ConfigError(f"sensing={sensing!r} needs numba ({err}); use sensing='dense'") from err
-            return sense_dense
-        return sense_kernel
+                raise ConfigError(f"sensing={sensing!r} needs numba ({err}); use sensing='dense' or 'grid'") from err
+            return torch_impl
+        return getattr(sensing_kernel, kernel)
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, *, seed: int | None = None, env_index: EnvIndex = None) -> tuple[torch.Tensor, dict]:
