@@ -35,8 +35,6 @@ Adaptation (stated, not hidden):
 
 from __future__ import annotations
 
-import functools
-
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -47,6 +45,7 @@ from lamarl.controllers.terms import (
     spring_repulsion,
     velocity_consensus,
 )
+from lamarl.jit import kernel
 from lamarl.sim.neighbours import pair_values
 from lamarl.tasks.base import StateView, Task
 
@@ -79,14 +78,9 @@ def _cells_around(state: StateView, r_cover: float) -> tuple[torch.Tensor, torch
     return ids.expand_as(d), d
 
 
-@functools.cache
 def _compiled():
     """The compiled exploration sums, or None where numba does not import (torch's sums serve)."""
-    try:
-        from lamarl.controllers.meanshift_kernel import exploration_means
-    except Exception:
-        return None
-    return exploration_means
+    return kernel("lamarl.controllers.meanshift_kernel", "exploration_means")
 
 
 class MeanShiftController:

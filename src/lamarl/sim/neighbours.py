@@ -13,9 +13,9 @@ matrix of small swarms (``torch.cdist``) may differ from it in the last bits.
 
 from __future__ import annotations
 
-import functools
-
 import torch
+
+from lamarl.jit import kernel
 
 # below this many robots the pair matrix is cheaper; the list makes Mean-shift's closed loop in one env
 # 1.3x faster at 300 robots and 2.5x at 1000 (docs/benchmarks.md)
@@ -39,19 +39,10 @@ def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torc
     """
     if not extent > 0:
         raise ValueError(f"extent must be > 0, got {extent}")
-    kernel = _kernel() if pos.device.type == "cpu" and pos.dtype == torch.float32 else None
-    if kernel is not None:
-        return kernel(pos, radius, extent)
+    compiled = kernel("lamarl.sim.neighbours_kernel", "within_radius_kernel") if pos.device.type == "cpu" else None
+    if compiled is not None and pos.dtype == torch.float32:
+        return compiled(pos, radius, extent)
     return within_radius_torch(pos, radius, extent)
-
-
-@functools.cache
-def _kernel():
-    try:
-        from lamarl.sim.neighbours_kernel import within_radius_kernel
-    except Exception:  # numba missing, or failing to set up on this platform: torch's loops serve
-        return None
-    return within_radius_kernel
 
 
 def within_radius_torch(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -55,6 +55,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
+from lamarl.jit import kernel
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
 from lamarl.sim.neighbours import use_list, within_radius
 from lamarl.sim.physics import PhysicsConfig, integrate
@@ -388,20 +389,17 @@ class AssemblyTask:
         self.lattice = None
         self.perception = self.perceive()
 
-    def _compiled_or(self, sensing: str, asks: tuple[str, ...], torch_impl, kernel: str) -> Callable[..., CellSensing]:
-        """``kernel`` of :mod:`lamarl.tasks.sensing_kernel` where ``sensing`` asks for it (one of ``asks``) or
+    def _compiled_or(self, sensing: str, asks: tuple[str, ...], torch_impl, name: str) -> Callable[..., CellSensing]:
+        """``name`` of :mod:`lamarl.tasks.sensing_kernel` where ``sensing`` asks for it (one of ``asks``) or
         is ``auto`` on CPU and numba imports; else ``torch_impl``."""
         if not (sensing in asks or (sensing == "auto" and self.device.type == "cpu")):
             return torch_impl
         if self.device.type != "cpu":
             raise ConfigError(f"sensing={sensing!r} runs on the CPU; this task is on {self.device}")
-        try:
-            from lamarl.tasks import sensing_kernel
-        except Exception as err:  # numba missing, or failing to set up on this platform
-            if sensing != "auto":
-                raise ConfigError(f"sensing={sensing!r} needs numba ({err}); use sensing='dense' or 'grid'") from err
-            return torch_impl
-        return getattr(sensing_kernel, kernel)
+        compiled = kernel("lamarl.tasks.sensing_kernel", name)
+        if compiled is None and sensing != "auto":
+            raise ConfigError(f"sensing={sensing!r} needs numba, which does not import; use sensing='dense' or 'grid'")
+        return compiled or torch_impl
 
     # ------------------------------------------------------------------ reset / step
     def reset(self, *, seed: int | None = None, env_index: EnvIndex = None) -> tuple[torch.Tensor, dict]:
