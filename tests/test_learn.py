@@ -22,7 +22,7 @@ from lamarl.learn.buffer import Batch, ReplayBuffer
 from lamarl.learn.config import alpha_at, noise_at, preset_values
 from lamarl.learn.maddpg import MADDPG
 from lamarl.learn.policy_file import PolicyError, load_policy_file
-from lamarl.learn.train import TrainConfig, Trainer, TrainingError
+from lamarl.learn.train import TrainConfig, Trainer, TrainingError, config_from_run
 
 runner = CliRunner()
 
@@ -596,3 +596,60 @@ def test_shipped_real_robot_policy_runs_the_papers_real_swarm():
     # measured here: M1 0.40 against Mean-shift's 0.53, no collision once assembled (a floor, not a goal)
     assert ours.m1_mean >= 0.65 * theirs.m1_mean
     assert ours.collisions_per_step_last_100 <= 0.5
+
+
+def _best_episode(rows: list[dict], max_pairs: float) -> int:
+    """The keep_best rule, read off eval.csv: highest mean M1 among the collision-free-enough evaluations."""
+    safe = [r for r in rows if float(r["mean/pairs_last_100"]) <= max_pairs]
+    pick = (
+        max(safe, key=lambda r: float(r["mean/m1"]))
+        if safe
+        else min(rows, key=lambda r: float(r["mean/pairs_last_100"]))
+    )
+    return int(pick["episode"])
+
+
+def test_keep_best_ships_the_best_periodic_evaluation_and_survives_resume(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny(episodes=4, eval_every=2, keep_best=True, best_max_pairs=10.0), run).run()
+    Trainer.resume(run, episodes=10).run()
+    rows = read_csv(run / "eval.csv")
+    assert [int(r["episode"]) for r in rows] == [2, 4, 6, 8, 10]
+    m1 = [float(r["mean/m1"]) for r in rows]
+    assert len(set(m1)) > 1  # the rule is exercised, not a tie
+    best = _best_episode(rows, 10.0)
+    _, header = load_policy_file(run / "policy.pt")
+    assert header["selected"] == "best periodic evaluation" and header["episodes"] == best
+    assert header["selection"]["episode"] == best and header["episodes_trained"] == 10
+    assert header["selection"]["mean/m1"] == pytest.approx(max(m1))
+    _, last = load_policy_file(run / "policy_last.pt")
+    assert last["selected"] == "last" and last["episodes"] == 10
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["policy"] == "best" and summary["best_eval"]["episode"] == best
+    # the best actor is the one evaluated then: evaluating policy.pt again gives that evaluation's M1
+    from lamarl.evaluate import evaluate_shapes
+    from lamarl.learn.policy_file import ActorController
+
+    actor, _ = load_policy_file(run / "policy.pt")
+    cfg = config_from_run(run)
+    results, _ = evaluate_shapes(
+        lambda task: ActorController(actor),
+        cfg.eval_shapes,
+        cfg.task.model_copy(update={"max_steps": None}),
+        steps=cfg.eval_steps,
+        seed=12345,
+    )
+    assert results[0].m1_mean == pytest.approx(header["selection"]["mean/m1"], abs=1e-6)
+
+
+def test_keep_best_prefers_fewer_collisions_and_can_be_turned_off(tmp_path):
+    strict = tmp_path / "strict"
+    Trainer(tiny(episodes=6, eval_every=2, keep_best=True, best_max_pairs=0.0), strict).run()
+    rows = read_csv(strict / "eval.csv")
+    _, header = load_policy_file(strict / "policy.pt")
+    assert header["selection"]["episode"] == _best_episode(rows, 0.0)
+    plain = tmp_path / "plain"
+    Trainer(tiny(episodes=4, eval_every=2, keep_best=False), plain).run()
+    _, header = load_policy_file(plain / "policy.pt")
+    assert header["selected"] == "last" and not (plain / "policy_last.pt").exists()
+    assert TrainConfig(preset="paper").keep_best is False and TrainConfig().keep_best is True

@@ -148,6 +148,17 @@ class TrainConfig(BaseModel):
     device: str = Field("cpu", description="cpu or cuda")
     eval_every: int = Field(100, ge=1, description="evaluate every this many episodes")
     eval_shapes: tuple[str, ...] = Field(("R", "L", "T"), description="shapes of the periodic evaluation")
+    keep_best: bool = setting(
+        True,
+        "policy.pt is the actor of the best periodic evaluation (highest mean M1 among those with at most "
+        "best_max_pairs colliding pairs per step over their last 100 steps), not the last one; policy_last.pt "
+        "keeps the last. The periodic evaluation has its own starts (seed 12345), never the evaluation's",
+        paper=False,
+        authors=False,
+    )
+    best_max_pairs: float = Field(
+        0.05, ge=0, description="keep_best: the most colliding pairs per step, last 100 steps, a best actor may have"
+    )
     eval_steps: int = Field(200, ge=1, description="steps of each periodic evaluation")
     checkpoint_every: int = Field(50, ge=1, description="checkpoint every this many episodes")
     task: AssemblyConfig | None = Field(None, description="the task; unset: the 26 letters, episode_length steps")

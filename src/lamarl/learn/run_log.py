@@ -77,8 +77,12 @@ class RunLog:
     def _append(self, name: str, row: dict) -> None:
         path = self.run_dir / name
         new = not path.exists()
+        fields = list(row)
+        if not new:  # a run resumed by a newer version keeps its file's columns (a new one is left out)
+            with open(path, newline="") as fh:
+                fields = next(csv.reader(fh), None) or fields
         with open(path, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(row))
+            writer = csv.DictWriter(fh, fieldnames=fields, restval="", extrasaction="ignore")
             if new:
                 writer.writeheader()
             writer.writerow(row)

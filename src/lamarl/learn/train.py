@@ -16,6 +16,7 @@ files in :mod:`lamarl.learn.checkpoints`; :meth:`Trainer.run` is the loop, top t
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -110,6 +111,8 @@ class Trainer:
         self.wall_seconds = 0.0
         self.timing = {"simulation": 0.0, "functions": 0.0, "policy": 0.0, "updates": 0.0, "evaluation": 0.0}
         self.last_eval: dict = {}
+        #: keep_best: the best periodic evaluation so far and its actor's weights (kept in the checkpoint)
+        self.best: dict | None = None
         self._seeded = False
 
     # ------------------------------------------------------------------ the loop
@@ -131,6 +134,7 @@ class Trainer:
                     if self._crossed(before, cfg.eval_every):
                         self.last_eval = self.evaluate()
                         self.log.evaluation(self.last_eval)
+                        self._consider_best(self.last_eval)
                     if self._crossed(before, cfg.checkpoint_every):
                         self.save_checkpoint()
                     if self.progress:
@@ -142,7 +146,11 @@ class Trainer:
                     f"interrupted at episode {self.episode}/{cfg.episodes}; checkpoint saved. "
                     f"Continue with: lamarl train --resume {self.run_dir}"
                 ) from None
-        self._save_policy()
+        if self.best is not None:  # keep_best: policy.pt is the best actor, policy_last.pt the last
+            self._save_policy("policy_last.pt")
+            self._save_policy("policy.pt", self.best)
+        else:
+            self._save_policy("policy.pt")
         summary = self.summary()
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
@@ -318,7 +326,27 @@ class Trainer:
         out["mean/m1"] = sum(r.m1_mean for r in results) / len(results)
         out["mean/m2"] = sum(r.m2_mean for r in results) / len(results)
         out["mean/collisions"] = sum(r.collisions for r in results) / len(results)
+        out["mean/pairs_last_100"] = sum(r.collisions_per_step_last_100 for r in results) / len(results)
         return out
+
+    def _best_key(self, row: dict) -> tuple[bool, float]:
+        """Rank an evaluation: collision-free enough first, then by coverage (else by fewest late collisions)."""
+        pairs = row["mean/pairs_last_100"]
+        safe = pairs <= self.cfg.best_max_pairs
+        return safe, row["mean/m1"] if safe else -pairs
+
+    def _consider_best(self, row: dict) -> None:
+        """keep_best: remember the actor of an evaluation that ranks above every earlier one."""
+        if not self.cfg.keep_best or (self.best is not None and self._best_key(row) <= self._best_key(self.best)):
+            return
+        actor = {k: v.detach().clone() for k, v in self.learner.actor.state_dict().items()}
+        keys = ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")
+        self.best = {**{k: row[k] for k in keys}, "actor": actor}
+        self._save_policy("policy_best.pt", self.best)
+        self.log.event(
+            f"best periodic evaluation so far at episode {row['episode']}: mean M1 {row['mean/m1']:.4f}, "
+            f"{row['mean/pairs_last_100']:.3f} colliding pairs per step over the last 100 steps"
+        )
 
     def _guard(self, name: str, value: torch.Tensor) -> torch.Tensor:
         if not torch.isfinite(value).all():
@@ -353,6 +381,7 @@ class Trainer:
                 "wall_seconds": self.wall_seconds,
                 "timing": self.timing,
                 "last_eval": self.last_eval,
+                "best": self.best,
                 "task_generator": self.task.generator.get_state(),
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
@@ -370,6 +399,7 @@ class Trainer:
         self.wall_seconds = float(state["wall_seconds"])
         self.timing.update(state["timing"])
         self.last_eval = state["last_eval"]
+        self.best = state.get("best")
         self.task.generator.set_state(state["task_generator"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
@@ -397,11 +427,23 @@ class Trainer:
         trainer.load_checkpoint()
         return trainer
 
-    def _save_policy(self) -> None:
+    def _save_policy(self, name: str, best: dict | None = None) -> None:
+        """The actor as a policy file: the present one, or (``best``) that of the best periodic evaluation."""
         cfg = self.cfg
+        actor = self.learner.actor
+        if best is not None:
+            actor = copy.deepcopy(actor)
+            actor.load_state_dict(best["actor"])
+        selection = {"selected": "last"}
+        if best is not None:
+            selection = {
+                "selected": "best periodic evaluation",
+                "selection": {k: v for k, v in best.items() if k != "actor"},
+                "episodes_trained": self.episode,
+            }
         save_policy(
-            self.run_dir / "policy.pt",
-            self.learner.actor,
+            self.run_dir / name,
+            actor,
             {
                 "hidden": cfg.hidden,
                 "layers": cfg.layers,
@@ -409,7 +451,8 @@ class Trainer:
                 "method": cfg.method,
                 "functions": cfg.functions,
                 "preset": cfg.preset,
-                "episodes": self.episode,
+                "episodes": best["episode"] if best is not None else self.episode,
+                **selection,
                 "seed": cfg.seed,
                 "task": json.loads(cfg.task.model_dump_json()),
                 **provenance(),
@@ -427,6 +470,8 @@ class Trainer:
             "seconds_per_episode": self.wall_seconds / max(self.episode, 1),
             "timing_seconds": self.timing,
             "final_eval": self.last_eval,
+            "policy": "best" if self.best is not None else "last",
+            "best_eval": {k: v for k, v in self.best.items() if k != "actor"} if self.best is not None else None,
         }
 
 
@@ -435,6 +480,8 @@ def config_from_run(run_dir: Path) -> TrainConfig:
     if not path.is_file():
         raise PolicyError(f"{str(run_dir)!r} is not a training run directory (no config.json)")
     try:
-        return TrainConfig.model_validate_json(path.read_text())
+        saved = json.loads(path.read_text())
+        saved.setdefault("keep_best", False)  # a run from before keep_best existed resumes as it started
+        return TrainConfig.model_validate(saved)
     except Exception as exc:
         raise PolicyError(f"{path}: unreadable run config ({type(exc).__name__})") from None
