@@ -644,8 +644,11 @@ def test_keep_best_ships_the_best_periodic_evaluation_and_survives_resume(tmp_pa
 
 def test_keep_best_prefers_fewer_collisions_and_can_be_turned_off(tmp_path):
     strict = tmp_path / "strict"
-    Trainer(tiny(episodes=6, eval_every=2, keep_best=True, best_max_pairs=0.0), strict).run()
+    Trainer(tiny(episodes=6, eval_every=2, keep_best=True, best_max_pairs=0.0, keep_policies=True), strict).run()
     rows = read_csv(strict / "eval.csv")
+    kept = sorted(p.name for p in (strict / "policies").iterdir())
+    assert kept == [f"episode_{int(r['episode']):06d}.pt" for r in rows]
+    assert load_policy_file(strict / "policies" / kept[-1])[1]["episodes"] == 6
     _, header = load_policy_file(strict / "policy.pt")
     assert header["selection"]["episode"] == _best_episode(rows, 0.0)
     plain = tmp_path / "plain"

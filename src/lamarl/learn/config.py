@@ -160,6 +160,10 @@ class TrainConfig(BaseModel):
         0.05, ge=0, description="keep_best: the most colliding pairs per step, last 100 steps, a best actor may have"
     )
     eval_steps: int = Field(200, ge=1, description="steps of each periodic evaluation")
+    eval_envs: int = Field(1, ge=1, description="initial states per shape in each periodic evaluation")
+    keep_policies: bool = Field(
+        False, description="also write the actor of every periodic evaluation as policies/episode_NNNNNN.pt"
+    )
     checkpoint_every: int = Field(50, ge=1, description="checkpoint every this many episodes")
     task: AssemblyConfig | None = Field(None, description="the task; unset: the 26 letters, episode_length steps")
     experts: str | None = Field(None, description="AIRL: expert directory ('lamarl experts collect')")

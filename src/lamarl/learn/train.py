@@ -135,6 +135,9 @@ class Trainer:
                         self.last_eval = self.evaluate()
                         self.log.evaluation(self.last_eval)
                         self._consider_best(self.last_eval)
+                        if cfg.keep_policies:
+                            (self.run_dir / "policies").mkdir(exist_ok=True)
+                            self._save_policy(f"policies/episode_{self.episode:06d}.pt")
                     if self._crossed(before, cfg.checkpoint_every):
                         self.save_checkpoint()
                     if self.progress:
@@ -314,6 +317,7 @@ class Trainer:
             eval_cfg,
             steps=self.cfg.eval_steps,
             seed=12345,
+            n_envs=self.cfg.eval_envs,
             device=self.cfg.device,
         )
         self.timing["evaluation"] += time.perf_counter() - t0
