@@ -360,9 +360,9 @@ def test_presets_are_the_documented_values_and_explicit_fields_win():
     assert official["gamma"] == 0.95 and paper["gamma"] == 0.99 and official["obs_layout"] == "official"
     assert (official["epsilon"], paper["epsilon"]) == (0.1, 0.6)
     # tuned = the authors' code + a ~17x prior weight + the functions' 1.3 r_avoid safety margin + the paper's
-    # exploration rate + normalised observations + 1000 episodes
+    # exploration rate + normalised observations + 1000 episodes, shipping the best periodic evaluation's actor
     changed = {k for k in tuned if tuned[k] != official.get(k)}
-    assert changed == {"alpha", "function_margin", "epsilon", "obs_norm", "episodes"}
+    assert changed == {"alpha", "function_margin", "epsilon", "obs_norm", "episodes", "keep_best"}
     assert tuned["function_margin"] == 1.3 and tuned["obs_norm"] and tuned["episodes"] == 1000
     assert (tuned["alpha"], tuned["epsilon"]) == (0.25, paper["epsilon"])
     cfg = TrainConfig(preset="paper", gamma=0.9)
@@ -638,6 +638,7 @@ def test_keep_best_ships_the_best_periodic_evaluation_and_survives_resume(tmp_pa
         cfg.task.model_copy(update={"max_steps": None}),
         steps=cfg.eval_steps,
         seed=12345,
+        n_envs=cfg.eval_envs,
     )
     assert results[0].m1_mean == pytest.approx(header["selection"]["mean/m1"], abs=1e-6)
 

@@ -146,8 +146,11 @@ class TrainConfig(BaseModel):
     precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = Field(0, description="seed of every generator (the authors' code: 226)")
     device: str = Field("cpu", description="cpu or cuda")
-    eval_every: int = Field(100, ge=1, description="evaluate every this many episodes")
-    eval_shapes: tuple[str, ...] = Field(("R", "L", "T"), description="shapes of the periodic evaluation")
+    eval_every: int = Field(50, ge=1, description="evaluate every this many episodes")
+    eval_shapes: tuple[str, ...] = Field(
+        ("R", "L", "T", "E", "M", "O"),
+        description="shapes of the periodic evaluation (its starts: seed 12345, never the evaluation's)",
+    )
     keep_best: bool = setting(
         True,
         "policy.pt is the actor of the best periodic evaluation (highest mean M1 among those with at most "
@@ -157,10 +160,13 @@ class TrainConfig(BaseModel):
         authors=False,
     )
     best_max_pairs: float = Field(
-        0.05, ge=0, description="keep_best: the most colliding pairs per step, last 100 steps, a best actor may have"
+        0.01,
+        ge=0,
+        description="keep_best: the most colliding pairs per step over the last 100 steps a best actor may have "
+        "(0.01: below Mean-shift's 0.015-0.018 once assembled)",
     )
-    eval_steps: int = Field(200, ge=1, description="steps of each periodic evaluation")
-    eval_envs: int = Field(1, ge=1, description="initial states per shape in each periodic evaluation")
+    eval_steps: int = Field(300, ge=1, description="steps of each periodic evaluation")
+    eval_envs: int = Field(2, ge=1, description="initial states per shape in each periodic evaluation")
     keep_policies: bool = Field(
         False, description="also write the actor of every periodic evaluation as policies/episode_NNNNNN.pt"
     )
