@@ -604,7 +604,7 @@ def _best_episode(rows: list[dict], max_pairs: float) -> int:
     pick = (
         max(safe, key=lambda r: float(r["mean/m1"]))
         if safe
-        else min(rows, key=lambda r: float(r["mean/pairs_last_100"]))
+        else max(rows, key=lambda r: (-float(r["mean/pairs_last_100"]), float(r["mean/m1"])))
     )
     return int(pick["episode"])
 
@@ -657,3 +657,83 @@ def test_keep_best_prefers_fewer_collisions_and_can_be_turned_off(tmp_path):
     _, header = load_policy_file(plain / "policy.pt")
     assert header["selected"] == "last" and not (plain / "policy_last.pt").exists()
     assert TrainConfig(preset="paper").keep_best is False and TrainConfig().keep_best is True
+
+
+def _row(episode: int, m1: float, pairs: float) -> dict:
+    return {"episode": episode, "mean/m1": m1, "mean/m2": 1.0, "mean/pairs_last_100": pairs}
+
+
+def test_keep_best_rule_on_made_up_evaluations(tmp_path):
+    trainer = Trainer(tiny(keep_best=True, best_max_pairs=0.01), tmp_path / "run")
+    key = trainer._best_key
+    assert key(_row(1, 0.40, 0.0)) > key(_row(2, 0.60, 0.02))  # collision-free enough beats more coverage
+    assert key(_row(1, 0.50, 0.01)) > key(_row(2, 0.45, 0.0))  # among those, coverage decides
+    assert key(_row(1, 0.40, 0.03)) > key(_row(2, 0.60, 0.05))  # none is: fewest late collisions
+    assert key(_row(1, 0.50, 0.03)) > key(_row(2, 0.40, 0.03))  # ... then coverage
+    assert key(_row(1, 0.0, 9.0)) > key(_row(2, 0.9, float("nan")))  # a NaN never wins
+    for episode, m1, pairs in ((2, 0.30, 0.5), (4, 0.35, 0.0), (6, 0.50, 0.2), (8, 0.34, 0.0), (10, 0.35, 0.0)):
+        trainer._consider_best(_row(episode, m1, pairs))
+    assert trainer.best["episode"] == 4  # a tie keeps the earlier one
+    _, header = load_policy_file(tmp_path / "run" / "policy_best.pt")
+    assert header["selection"]["episode"] == 4 and header["selected"] == "best periodic evaluation"
+
+
+def test_logs_survive_new_columns_and_torn_files(tmp_path):
+    from lamarl.learn.run_log import RunLog
+
+    log = RunLog(tmp_path)
+    log.evaluation({"episode": 2, "mean/m1": 0.5})
+    log.evaluation({"episode": 4, "mean/m1": 0.6, "mean/pairs_last_100": 0.0})  # a newer version's extra column
+    assert read_csv(tmp_path / "eval.csv") == [{"episode": "2", "mean/m1": "0.5"}, {"episode": "4", "mean/m1": "0.6"}]
+    (tmp_path / "progress.csv").write_text("")  # created, then killed before the header reached the disk
+    log.progress({"episode": 8, "reward_mean": 0.1, "noise": 0.5, "steps_per_s": 9.0}, {})
+    assert read_csv(tmp_path / "progress.csv") == [
+        {"episode": "8", "reward_mean": "0.1", "noise": "0.5", "steps_per_s": "9.0"}
+    ]
+    (tmp_path / "eval.csv").write_text("6,0.7\n")  # a file that lost its header is kept aside, not appended to
+    log.truncate_after(10)
+    assert (tmp_path / "eval.csv.unreadable").read_text() == "6,0.7\n" and not (tmp_path / "eval.csv").exists()
+
+
+def test_a_run_from_before_keep_best_resumes_as_it_started(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny(episodes=2, eval_every=2), run).run()
+    saved = json.loads((run / "config.json").read_text())
+    for field in ("keep_best", "eval_envs", "best_max_pairs", "keep_policies"):
+        del saved[field]
+    (run / "config.json").write_text(json.dumps(saved))
+    cfg = config_from_run(run)
+    assert cfg.keep_best is False and cfg.eval_envs == 1
+
+
+def test_an_interrupted_evaluation_is_done_again_on_resume(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    calls = {"n": 0}
+    original = Trainer.evaluate
+
+    def evaluate(self):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(Trainer, "evaluate", evaluate)
+    with pytest.raises(TrainingError, match="interrupted at episode 4"):
+        Trainer(tiny(episodes=8, eval_every=2, keep_best=True, best_max_pairs=10.0), run).run()
+    monkeypatch.setattr(Trainer, "evaluate", original)
+    Trainer.resume(run).run()
+    rows = read_csv(run / "eval.csv")
+    assert [int(r["episode"]) for r in rows] == [2, 4, 6, 8]
+    _, header = load_policy_file(run / "policy.pt")
+    assert header["selection"]["episode"] == _best_episode(rows, 10.0)
+
+
+def test_files_newer_than_the_restored_checkpoint_are_rewritten_or_removed(tmp_path):
+    run = tmp_path / "run"
+    Trainer(tiny(episodes=6, eval_every=2, checkpoint_every=4, keep_best=True, keep_policies=True), run).run()
+    (run / "checkpoint.pt").unlink()  # the newest is lost: the episode-4 checkpoint is restored
+    trainer = Trainer.resume(run)
+    assert trainer.episode == 4
+    assert sorted(p.name for p in (run / "policies").iterdir()) == ["episode_000002.pt", "episode_000004.pt"]
+    _, header = load_policy_file(run / "policy_best.pt")
+    assert header["selection"]["episode"] == trainer.best["episode"] <= 4

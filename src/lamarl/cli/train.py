@@ -85,7 +85,7 @@ def write_learning_curves(directory: Path) -> Path | None:
     panels = {
         "coverage M1": {s: [r[f"{s}/m1"] for r in rows] for s in shapes},
         "uniformity M2 (variance)": {s: [r[f"{s}/m2"] for r in rows] for s in shapes},
-        "colliding pairs (sum over eval steps)": {s: [r[f"{s}/collisions"] for r in rows] for s in shapes},
+        "colliding pairs (sum over eval steps and starts)": {s: [r[f"{s}/collisions"] for r in rows] for s in shapes},
     }
     return plot_curves(episodes, panels, directory / "learning_curves.png", "training episode")
 

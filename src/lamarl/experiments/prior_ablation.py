@@ -89,6 +89,7 @@ def _fields(cfg: PriorAblationConfig, arm: str, seed: int) -> dict:
         "eval_every": cfg.eval_every,
         "eval_steps": cfg.eval_steps,
         "eval_shapes": list(cfg.shapes),
+        "eval_envs": 1,  # the convergence band was set on one start's noise
     }
 
 

@@ -243,6 +243,8 @@ def to_markdown(doc: dict) -> str:
         f"{cfg['episodes']} training episodes, {cfg['steps']} steps per shape) on {machine()}.",
         "",
         "Cells: mean (std) over the steps, averaged over the seeds, ± the 95 % t-interval across seeds.",
+        "A trained method is evaluated with its run's `policy.pt`: with `keep_best` (the `tuned` preset) the actor "
+        "of its best periodic evaluation (`summary.json`: `best_eval`), else its last actor.",
         "",
     ]
     for title, _, _, higher in COLUMNS:

@@ -58,17 +58,22 @@ class RunLog:
         self._append(EVAL, row)
         self._scalars("eval", {k: v for k, v in row.items() if k != "episode"}, row["episode"])
 
-    def truncate_after(self, episode: int) -> None:
-        """Keep the rows of episodes <= ``episode`` (a resumed run restarts after it)."""
-        for name in (PROGRESS, EVAL):
+    def truncate_after(self, episode: int, *, evaluations_through: int | None = None) -> None:
+        """Keep the rows of episodes <= ``episode`` (a resumed run restarts after it); ``eval.csv`` keeps those
+        <= ``evaluations_through`` when given (an evaluation to be done again)."""
+        for name, last in (
+            (PROGRESS, episode),
+            (EVAL, episode if evaluations_through is None else evaluations_through),
+        ):
             path = self.run_dir / name
             if not path.is_file():
                 continue
             with open(path, newline="") as fh:
                 rows = list(csv.reader(fh))
-            if not rows:
+            if not rows or rows[0][:1] != ["episode"]:  # empty, or a header lost to a crash: start again
+                _set_aside(path)
                 continue
-            kept = [rows[0]] + [r for r in rows[1:] if r and float(r[0]) <= episode]
+            kept = [rows[0]] + [r for r in rows[1:] if r and _number(r[0]) <= last]
             tmp = path.with_name(path.name + ".tmp")
             with open(tmp, "w", newline="") as fh:
                 csv.writer(fh).writerows(kept)
@@ -76,11 +81,16 @@ class RunLog:
 
     def _append(self, name: str, row: dict) -> None:
         path = self.run_dir / name
-        new = not path.exists()
         fields = list(row)
-        if not new:  # a run resumed by a newer version keeps its file's columns (a new one is left out)
+        header = None
+        if path.exists():  # a run resumed by a newer version keeps its file's columns (a new one is left out)
             with open(path, newline="") as fh:
-                fields = next(csv.reader(fh), None) or fields
+                header = next(csv.reader(fh), None)
+            if not header or header[0] != "episode":  # empty, or cut before its header by a crash
+                _set_aside(path)
+                header = None
+        new = header is None
+        fields = header or fields
         with open(path, "a", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=fields, restval="", extrasaction="ignore")
             if new:
@@ -91,3 +101,19 @@ class RunLog:
         if self._writer is not None:
             for key, value in values.items():
                 self._writer.add_scalar(f"{namespace}/{key}", value, step)
+
+
+def _number(text: str) -> float:
+    """An episode cell; a torn last line (empty or cut) sorts after every episode, so it is dropped."""
+    try:
+        return float(text)
+    except ValueError:
+        return float("inf")
+
+
+def _set_aside(path: Path) -> None:
+    """A log without its header cannot be appended to: keep it as ``NAME.unreadable`` (nothing is deleted)."""
+    if path.stat().st_size == 0:
+        path.unlink()
+    else:
+        path.replace(path.with_name(path.name + ".unreadable"))

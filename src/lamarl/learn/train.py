@@ -113,6 +113,8 @@ class Trainer:
         self.last_eval: dict = {}
         #: keep_best: the best periodic evaluation so far and its actor's weights (kept in the checkpoint)
         self.best: dict | None = None
+        #: an evaluation is due for the present episode and not finished (an interrupt resumes with it)
+        self.eval_due = False
         self._seeded = False
 
     # ------------------------------------------------------------------ the loop
@@ -122,6 +124,8 @@ class Trainer:
         (self.run_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
         with self.log:
             try:
+                if self.eval_due:  # interrupted during the evaluation of the restored episode: redo it
+                    self._periodic_evaluation()
                 while self.episode < cfg.episodes:
                     t0 = time.perf_counter()
                     rollout = self._guarded_rollout()
@@ -131,13 +135,9 @@ class Trainer:
                     self.iteration += 1
                     row = self._progress_row(rollout, losses, time.perf_counter() - t0)
                     self.log.progress(row, losses)
-                    if self._crossed(before, cfg.eval_every):
-                        self.last_eval = self.evaluate()
-                        self.log.evaluation(self.last_eval)
-                        self._consider_best(self.last_eval)
-                        if cfg.keep_policies:
-                            (self.run_dir / "policies").mkdir(exist_ok=True)
-                            self._save_policy(f"policies/episode_{self.episode:06d}.pt")
+                    self.eval_due = self._crossed(before, cfg.eval_every)
+                    if self.eval_due:
+                        self._periodic_evaluation()
                     if self._crossed(before, cfg.checkpoint_every):
                         self.save_checkpoint()
                     if self.progress:
@@ -157,6 +157,16 @@ class Trainer:
         summary = self.summary()
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
+
+    def _periodic_evaluation(self) -> None:
+        """Evaluate, log, keep the best, keep the actor: one step that a resume redoes if it was cut."""
+        self.last_eval = self.evaluate()
+        self.log.evaluation(self.last_eval)
+        self._consider_best(self.last_eval)
+        if self.cfg.keep_policies:
+            (self.run_dir / "policies").mkdir(exist_ok=True)
+            self._save_policy(f"policies/episode_{self.episode:06d}.pt")
+        self.eval_due = False
 
     def _crossed(self, before: int, every: int) -> bool:
         """True when the last rollout passed a multiple of ``every`` episodes, or ended the run."""
@@ -333,11 +343,14 @@ class Trainer:
         out["mean/pairs_last_100"] = sum(r.collisions_per_step_last_100 for r in results) / len(results)
         return out
 
-    def _best_key(self, row: dict) -> tuple[bool, float]:
-        """Rank an evaluation: collision-free enough first, then by coverage (else by fewest late collisions)."""
-        pairs = row["mean/pairs_last_100"]
+    def _best_key(self, row: dict) -> tuple:
+        """Rank an evaluation: collision-free enough first, by coverage; else by fewest late collisions, then
+        coverage. A NaN ranks last."""
+        pairs, m1 = row["mean/pairs_last_100"], row["mean/m1"]
+        if math.isnan(pairs) or math.isnan(m1):
+            return (False, -math.inf, -math.inf)
         safe = pairs <= self.cfg.best_max_pairs
-        return safe, row["mean/m1"] if safe else -pairs
+        return (True, m1, 0.0) if safe else (False, -pairs, m1)
 
     def _consider_best(self, row: dict) -> None:
         """keep_best: remember the actor of an evaluation that ranks above every earlier one."""
@@ -345,7 +358,8 @@ class Trainer:
             return
         actor = {k: v.detach().clone() for k, v in self.learner.actor.state_dict().items()}
         keys = ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")
-        self.best = {**{k: row[k] for k in keys}, "actor": actor}
+        # provenance now: after a resume the command and commit that trained this actor are still the header's
+        self.best = {**{k: row[k] for k in keys}, "actor": actor, "provenance": provenance()}
         self._save_policy("policy_best.pt", self.best)
         self.log.event(
             f"best periodic evaluation so far at episode {row['episode']}: mean M1 {row['mean/m1']:.4f}, "
@@ -386,6 +400,7 @@ class Trainer:
                 "timing": self.timing,
                 "last_eval": self.last_eval,
                 "best": self.best,
+                "eval_due": self.eval_due,
                 "task_generator": self.task.generator.get_state(),
                 "generator": self.generator.get_state(),
                 "torch_rng": torch.get_rng_state(),
@@ -404,6 +419,7 @@ class Trainer:
         self.timing.update(state["timing"])
         self.last_eval = state["last_eval"]
         self.best = state.get("best")
+        self.eval_due = bool(state.get("eval_due", False))
         self.task.generator.set_state(state["task_generator"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
@@ -419,7 +435,24 @@ class Trainer:
             self.log.event("no checkpoint yet: the run restarts from episode 0")
         elif loaded[1]:
             self.log.event(f"resumed from {loaded[0].name}; newer checkpoint unreadable: {loaded[1][0]}")
-        self.log.truncate_after(self.episode)
+        # an evaluation cut by the interrupt is done again: its row (if written) goes
+        self.log.truncate_after(self.episode, evaluations_through=self.episode - 1 if self.eval_due else None)
+        self._forget_newer_files()
+
+    def _forget_newer_files(self) -> None:
+        """After a restore: files written after the restored state (a kill between them and the checkpoint)
+        would contradict the run, so policy_best.pt is rewritten from the restored best and newer kept
+        actors go."""
+        best_file = self.run_dir / "policy_best.pt"
+        if self.best is not None:
+            self._save_policy(best_file.name, self.best)
+        else:
+            best_file.unlink(missing_ok=True)
+        for path in (self.run_dir / "policies").glob("episode_*.pt"):
+            if int(path.stem.split("_")[-1]) > self.episode or (
+                self.eval_due and int(path.stem.split("_")[-1]) == self.episode
+            ):
+                path.unlink()
 
     @classmethod
     def resume(cls, run_dir: Path, *, episodes: int | None = None, **kwargs) -> Trainer:
@@ -438,13 +471,14 @@ class Trainer:
         if best is not None:
             actor = copy.deepcopy(actor)
             actor.load_state_dict(best["actor"])
-        selection = {"selected": "last"}
+        selection, made_by = {"selected": "last"}, provenance()
         if best is not None:
             selection = {
                 "selected": "best periodic evaluation",
-                "selection": {k: v for k, v in best.items() if k != "actor"},
+                "selection": {k: best[k] for k in ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")},
                 "episodes_trained": self.episode,
             }
+            made_by = best.get("provenance") or made_by
         save_policy(
             self.run_dir / name,
             actor,
@@ -459,7 +493,7 @@ class Trainer:
                 **selection,
                 "seed": cfg.seed,
                 "task": json.loads(cfg.task.model_dump_json()),
-                **provenance(),
+                **made_by,
             },
         )
 
@@ -475,8 +509,16 @@ class Trainer:
             "timing_seconds": self.timing,
             "final_eval": self.last_eval,
             "policy": "best" if self.best is not None else "last",
-            "best_eval": {k: v for k, v in self.best.items() if k != "actor"} if self.best is not None else None,
+            "best_eval": (
+                {k: self.best[k] for k in ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")}
+                if self.best is not None
+                else None
+            ),
         }
+
+
+#: fields added after runs were first written, with the value that reproduces those runs
+_LEGACY = {"keep_best": False, "eval_envs": 1}
 
 
 def config_from_run(run_dir: Path) -> TrainConfig:
@@ -485,7 +527,8 @@ def config_from_run(run_dir: Path) -> TrainConfig:
         raise PolicyError(f"{str(run_dir)!r} is not a training run directory (no config.json)")
     try:
         saved = json.loads(path.read_text())
-        saved.setdefault("keep_best", False)  # a run from before keep_best existed resumes as it started
+        for field, before in _LEGACY.items():  # a run from before a field existed resumes as it started
+            saved.setdefault(field, before)
         return TrainConfig.model_validate(saved)
     except Exception as exc:
         raise PolicyError(f"{path}: unreadable run config ({type(exc).__name__})") from None
