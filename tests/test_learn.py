@@ -737,3 +737,14 @@ def test_files_newer_than_the_restored_checkpoint_are_rewritten_or_removed(tmp_p
     assert sorted(p.name for p in (run / "policies").iterdir()) == ["episode_000002.pt", "episode_000004.pt"]
     _, header = load_policy_file(run / "policy_best.pt")
     assert header["selection"]["episode"] == trainer.best["episode"] <= 4
+
+
+@pytest.mark.parametrize("flag, selected", [("--keep-last", "last"), ("--keep-best", "best periodic evaluation")])
+def test_keep_best_and_keep_last_flags(tmp_path, flag, selected):
+    run = tmp_path / "run"
+    args = ["train", "--episodes", "2", "--envs", "1", "--episode-length", "10", "--batch-size", "32"]
+    args += ["--updates-per-episode", "1", "--eval-every", "2", "--set", 'eval_shapes=["R"]', "--set", "eval_steps=10"]
+    result = runner.invoke(app, [*args, "--set", "buffer_rows=4000", flag, "--out", str(run), "--json"])
+    assert result.exit_code == 0, result.output
+    assert load_policy_file(run / "policy.pt")[1]["selected"] == selected
+    assert (run / "policy_last.pt").exists() == (flag == "--keep-best")

@@ -129,6 +129,7 @@ def train(
     resume: Path | None = typer.Option(None, "--resume", help="continue the run in this directory"),
     eval_every: int | None = _opt("eval_every", "--eval-every", min=1),
     checkpoint_every: int | None = _opt("checkpoint_every", "--checkpoint-every", min=1),
+    keep_best: bool | None = _opt("keep_best", "--keep-best/--keep-last"),
     log_every: int = typer.Option(
         50, "--log-every", min=1, help="a plain progress line every N episodes when stderr is not a terminal"
     ),
@@ -185,6 +186,7 @@ def train(
         seed=seed,
         eval_every=eval_every,
         checkpoint_every=checkpoint_every,
+        keep_best=keep_best,
         episode_length=episode_length,
         batch_size=batch_size,
         updates_per_episode=updates_per_episode,
