@@ -136,6 +136,24 @@ def bench_meanshift(
         return time_steps(step, device, **kw)[0]
 
 
+def bench_policy(N: int, device: torch.device, settle: int = 30, **kw) -> float:
+    """Seconds per closed-loop step of the shipped policy on letter R, N robots at the default density."""
+    import lamarl
+
+    policy = lamarl.load_policy("shipped")
+    cfg = policy.task_config.with_swarm(n_robots=N, shapes=("R",)).model_copy(update={"max_steps": None})
+    task = AssemblyTask(cfg, n_envs=1, device=device)
+    task.reset(seed=0)
+
+    def step():
+        task.step(policy(task))
+
+    with torch.no_grad():
+        for _ in range(settle):
+            step()
+        return time_steps(step, device, **kw)[0]
+
+
 def fmt_rate(seconds: float, E: int, N: int) -> str:
     return f"{E * N / seconds:,.0f}"
 
@@ -311,6 +329,13 @@ def main(argv: list[str] | None = None) -> None:
                 f"| {g / N * 1e6:.1f} | {g / s:.2f}x | {m / N * 1e6:.1f} | {m / s:.2f}x |",
                 flush=True,
             )
+        goal = 100.0  # steps/s at N = 1000 in one env (issue 12)
+        p = bench_policy(1000, device, **kw)
+        print(
+            f"\nOne env, N = 1000, closed loop with task.step: Mean-shift {1 / s:,.1f} steps/s "
+            f"({s * goal:.2f}x the goal's {1e3 / goal:.0f} ms), the shipped policy {1 / p:,.1f} steps/s "
+            f"({p * goal:.2f}x the goal's time; < 1 meets it)."
+        )
     if "reference" not in sections:
         return
 

@@ -513,3 +513,20 @@ def test_sequential_mode_advances_shape_index():
     expected = torch.stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1]], -1) + torch.tensor([0.2, -0.1])
     close(task.cells[1, : len(b)], expected, atol=1e-5)
     assert int(task.cell_valid[1].sum()) == len(b)
+
+
+def test_observation_is_built_once_per_state_and_again_after_any_change():
+    task = AssemblyTask(AssemblyConfig(shapes=("R", "L")), n_envs=2)
+    task.reset(seed=0)
+    obs, *_ = task.step(torch.zeros(2, task.config.n_robots, 2))
+    assert task.observation() is obs  # a controller asking after step gets the step's tensor
+    fresh = lambda: task._build_observation()
+    task.pos[0, 0, 0] += 0.05  # an in-place change of the state
+    again = task.observation()
+    assert again is not obs and torch.equal(again, fresh())
+    again[0, 0, 0] = 99.0  # an in-place change of the returned tensor
+    assert torch.equal(task.observation(), fresh()) and task.observation()[0, 0, 0] != 99.0
+    task.vel = task.vel + 0.01  # a new velocity tensor
+    assert torch.equal(task.observation(), fresh())
+    task.reset(seed=3, env_index=[1])  # a partial reset: a new perception
+    assert torch.equal(task.observation(), fresh())

@@ -2,7 +2,7 @@
 
 At 1000 robots the sums over each robot's window of ~185 cells are some twenty tensor passes and half of a
 closed-loop step. This loop makes one pass per robot after one per env for the cell counts. Its numbers are
-not torch's to the last bit (a scalar cosine and another summation order), so the controller uses it only
+not torch's to the last bit (another summation order, in float64), so the controller uses it only
 where the perception is a grid window (large swarms), and the default 30-robot swarm keeps torch's sums.
 """
 
@@ -15,10 +15,13 @@ import torch
 
 from lamarl.jit import jit
 
+_f32 = np.float32
+
 
 @jit
 def _exploration(ids, d, cells, pos, r_avoid, r_sense, count, m_fill, m_exp):
     E, N, W = ids.shape
+    pi32, rs32 = _f32(math.pi), _f32(r_sense)
     for e in range(E):
         count[:] = 0
         for n in range(N):
@@ -34,7 +37,8 @@ def _exploration(ids, d, cells, pos, r_avoid, r_sense, count, m_fill, m_exp):
                 dist = d[e, n, w]
                 if c < 0 or not dist <= r_sense:
                     continue
-                rho = 0.5 * (1.0 + math.cos(math.pi * dist / r_sense))
+                # float32 like torch's kernel (cosine_kernel), and twice as fast as a float64 cosine
+                rho = _f32(0.5) * (_f32(1.0) + math.cos(pi32 * dist / rs32))
                 rx, ry = cells[e, c, 0] - px, cells[e, c, 1] - py
                 sx += rho * rx
                 sy += rho * ry

@@ -208,6 +208,11 @@ def _as_index(env_index: EnvIndex, n_envs: int, device: torch.device) -> torch.T
     return idx
 
 
+def _same_state(a: tuple, b: tuple) -> bool:
+    """Two observation keys (perception, pos, its version, vel, its version): the same objects, unchanged."""
+    return all(x is y if isinstance(x, (torch.Tensor, Perception)) else x == y for x, y in zip(a, b))
+
+
 class AssemblyTask:
     """Batched shape assembly, a :class:`~lamarl.tasks.base.Task`: ``reset(seed=..., env_index=...)``, ``step(action)``.
 
@@ -285,6 +290,7 @@ class AssemblyTask:
         self.generator.manual_seed(0)
         E, N = n_envs, cfg.n_robots
         f32 = dict(dtype=torch.float32, device=self.device)
+        self._observation_cache: tuple | None = None
         self.pos = torch.zeros(E, N, 2, **f32)
         self.vel = torch.zeros(E, N, 2, **f32)
         self.shape_index = torch.zeros(E, dtype=torch.long, device=self.device)
@@ -582,7 +588,20 @@ class AssemblyTask:
 
     # ------------------------------------------------------------------ observation
     def observation(self) -> torch.Tensor:
-        """``[E, N, obs_dim]`` observation vectors for the current perception (see the class docstring)."""
+        """``[E, N, obs_dim]`` observation vectors for the current perception (see the class docstring).
+
+        Built once per state: ``step`` returns it and a controller asking again gets the same tensor. Any new
+        perception, position or velocity tensor, or an in-place change to one of them or to the returned
+        tensor, builds it again."""
+        key = (self.perception, self.pos, self.pos._version, self.vel, self.vel._version)
+        cached = self._observation_cache
+        if cached is not None and _same_state(cached[0], key) and cached[1]._version == cached[2]:
+            return cached[1]
+        obs = self._build_observation()
+        self._observation_cache = (key, obs, obs._version)
+        return obs
+
+    def _build_observation(self) -> torch.Tensor:
         cfg, p = self.config, self.perception
         E, N = self.n_envs, cfg.n_robots
         safe = p.neighbor_ids.clamp_min(0)

@@ -99,11 +99,50 @@ def _list_cells(listed, n_listed, free, n_free, official, keys, e, score, obs_ro
         _evenly_spaced(listed, n_listed, obs_row)
         _evenly_spaced(free, n_free, free_row)
         return
-    for j in range(n_free):
-        score[j] = -keys[e, free[j]]
-    order = np.argsort(score[:n_free])  # scores are distinct: no tie to break
+    _by_key_descending(free, n_free, keys, e, score)
     for j in range(obs_row.shape[0]):
-        obs_row[j] = free[order[j]] if j < n_free else -1
+        obs_row[j] = free[score[j]] if j < n_free else -1
+
+
+@_jit
+def _by_key_descending(cells, n, keys, e, order):
+    """``order[:n]``: the indices into ``cells[:n]`` by descending key (keys are distinct: no tie to break).
+
+    A bucket sort, 2-3x faster than an argsort for the ~150 cells a robot senses: the keys are spread
+    uniformly (random_keys), so each of >= 2n buckets over their range holds about one, and an insertion sort
+    finishes the buckets' order. Any monotone bucketing gives the same order; only the speed needs
+    uniformity."""
+    if n == 0:
+        return
+    lo = hi = keys[e, cells[0]]
+    for j in range(n):
+        k = keys[e, cells[j]]
+        lo = min(lo, k)
+        hi = max(hi, k)
+    nb = 1
+    while nb < 2 * n:
+        nb <<= 1
+    counts = np.zeros(nb + 1, np.int64)
+    bucket = np.empty(n, np.int64)
+    span = float(hi - lo) + 1.0  # float division is monotone in the key, and (k - lo) / span < 1
+    for j in range(n):
+        q = nb - 1 - min(int((keys[e, cells[j]] - lo) / span * nb), nb - 1)  # the highest keys first
+        bucket[j] = q
+        counts[q + 1] += 1
+    for q in range(nb):
+        counts[q + 1] += counts[q]
+    for j in range(n):
+        q = bucket[j]
+        order[counts[q]] = j
+        counts[q] += 1
+    for i in range(1, n):
+        x = order[i]
+        kx = keys[e, cells[x]]
+        j = i - 1
+        while j >= 0 and keys[e, cells[order[j]]] < kx:
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = x
 
 
 def _check(pos, cells, l_cell, rule: SensingRule, keys) -> None:
