@@ -598,15 +598,10 @@ def test_shipped_real_robot_policy_runs_the_papers_real_swarm():
     assert ours.collisions_per_step_last_100 <= 0.5
 
 
-def _best_episode(rows: list[dict], max_pairs: float) -> int:
+def _best_episode(rows: list[dict], max_pairs: float) -> int | None:
     """The keep_best rule, read off eval.csv: highest mean M1 among the collision-free-enough evaluations."""
     safe = [r for r in rows if float(r["mean/pairs_last_100"]) <= max_pairs]
-    pick = (
-        max(safe, key=lambda r: float(r["mean/m1"]))
-        if safe
-        else max(rows, key=lambda r: (-float(r["mean/pairs_last_100"]), float(r["mean/m1"])))
-    )
-    return int(pick["episode"])
+    return int(max(safe, key=lambda r: float(r["mean/m1"]))["episode"]) if safe else None
 
 
 def test_keep_best_ships_the_best_periodic_evaluation_and_survives_resume(tmp_path):
@@ -643,15 +638,18 @@ def test_keep_best_ships_the_best_periodic_evaluation_and_survives_resume(tmp_pa
     assert results[0].m1_mean == pytest.approx(header["selection"]["mean/m1"], abs=1e-6)
 
 
-def test_keep_best_prefers_fewer_collisions_and_can_be_turned_off(tmp_path):
-    strict = tmp_path / "strict"
+def test_keep_best_ships_the_last_actor_when_no_evaluation_is_eligible_and_can_be_turned_off(tmp_path):
+    strict = tmp_path / "strict"  # a few updates from random starts: every evaluation has collisions
     Trainer(tiny(episodes=6, eval_every=2, keep_best=True, best_max_pairs=0.0, keep_policies=True), strict).run()
     rows = read_csv(strict / "eval.csv")
+    assert all(float(r["mean/pairs_last_100"]) > 0 for r in rows) and _best_episode(rows, 0.0) is None
     kept = sorted(p.name for p in (strict / "policies").iterdir())
     assert kept == [f"episode_{int(r['episode']):06d}.pt" for r in rows]
     assert load_policy_file(strict / "policies" / kept[-1])[1]["episodes"] == 6
     _, header = load_policy_file(strict / "policy.pt")
-    assert header["selection"]["episode"] == _best_episode(rows, 0.0)
+    assert header["selected"] == "last" and header["episodes"] == 6
+    assert "no periodic evaluation had at most 0.0" in (strict / "events.log").read_text()
+    assert json.loads((strict / "summary.json").read_text())["policy"] == "last"
     plain = tmp_path / "plain"
     Trainer(tiny(episodes=4, eval_every=2, keep_best=False), plain).run()
     _, header = load_policy_file(plain / "policy.pt")
@@ -665,17 +663,15 @@ def _row(episode: int, m1: float, pairs: float) -> dict:
 
 def test_keep_best_rule_on_made_up_evaluations(tmp_path):
     trainer = Trainer(tiny(keep_best=True, best_max_pairs=0.01), tmp_path / "run")
-    key = trainer._best_key
-    assert key(_row(1, 0.40, 0.0)) > key(_row(2, 0.60, 0.02))  # collision-free enough beats more coverage
-    assert key(_row(1, 0.50, 0.01)) > key(_row(2, 0.45, 0.0))  # among those, coverage decides
-    assert key(_row(1, 0.40, 0.03)) > key(_row(2, 0.60, 0.05))  # none is: fewest late collisions
-    assert key(_row(1, 0.50, 0.03)) > key(_row(2, 0.40, 0.03))  # ... then coverage
-    assert key(_row(1, 0.0, 9.0)) > key(_row(2, 0.9, float("nan")))  # a NaN never wins
-    for episode, m1, pairs in ((2, 0.30, 0.5), (4, 0.35, 0.0), (6, 0.50, 0.2), (8, 0.34, 0.0), (10, 0.35, 0.0)):
+    for episode, m1, pairs in ((2, 0.60, 0.5), (4, 0.35, float("nan")), (6, float("nan"), 0.0)):
         trainer._consider_best(_row(episode, m1, pairs))
-    assert trainer.best["episode"] == 4  # a tie keeps the earlier one
+    assert trainer.best is None  # too many collisions, or NaN: never the best
+    rows = ((8, 0.35, 0.0), (10, 0.50, 0.2), (12, 0.34, 0.01), (14, 0.36, 0.005), (16, 0.36, 0.0), (18, 0.9, 0.02))
+    for episode, m1, pairs in rows:
+        trainer._consider_best(_row(episode, m1, pairs))
+    assert trainer.best["episode"] == 14  # the most coverage among the eligible; a tie keeps the earlier
     _, header = load_policy_file(tmp_path / "run" / "policy_best.pt")
-    assert header["selection"]["episode"] == 4 and header["selected"] == "best periodic evaluation"
+    assert header["selection"]["episode"] == 14 and header["selected"] == "best periodic evaluation"
 
 
 def test_logs_survive_new_columns_and_torn_files(tmp_path):
@@ -730,7 +726,8 @@ def test_an_interrupted_evaluation_is_done_again_on_resume(tmp_path, monkeypatch
 
 def test_files_newer_than_the_restored_checkpoint_are_rewritten_or_removed(tmp_path):
     run = tmp_path / "run"
-    Trainer(tiny(episodes=6, eval_every=2, checkpoint_every=4, keep_best=True, keep_policies=True), run).run()
+    cfg = tiny(episodes=6, eval_every=2, checkpoint_every=4, keep_best=True, best_max_pairs=100.0, keep_policies=True)
+    Trainer(cfg, run).run()
     (run / "checkpoint.pt").unlink()  # the newest is lost: the episode-4 checkpoint is restored
     trainer = Trainer.resume(run)
     assert trainer.episode == 4
@@ -744,7 +741,8 @@ def test_keep_best_and_keep_last_flags(tmp_path, flag, selected):
     run = tmp_path / "run"
     args = ["train", "--episodes", "2", "--envs", "1", "--episode-length", "10", "--batch-size", "32"]
     args += ["--updates-per-episode", "1", "--eval-every", "2", "--set", 'eval_shapes=["R"]', "--set", "eval_steps=10"]
-    result = runner.invoke(app, [*args, "--set", "buffer_rows=4000", flag, "--out", str(run), "--json"])
+    args += ["--set", "buffer_rows=4000", "--set", "best_max_pairs=100"]  # a tiny run collides: all eligible
+    result = runner.invoke(app, [*args, flag, "--out", str(run), "--json"])
     assert result.exit_code == 0, result.output
     assert load_policy_file(run / "policy.pt")[1]["selected"] == selected
     assert (run / "policy_last.pt").exists() == (flag == "--keep-best")

@@ -154,8 +154,9 @@ class TrainConfig(BaseModel):
     keep_best: bool = setting(
         True,
         "policy.pt is the actor of the best periodic evaluation (highest mean M1 among those with at most "
-        "best_max_pairs colliding pairs per step over their last 100 steps), not the last one; policy_last.pt "
-        "keeps the last. The periodic evaluation has its own starts (seed 12345), never the evaluation's",
+        "best_max_pairs colliding pairs per step over their last 100 steps; none such: the last actor), not the "
+        "last one; policy_last.pt keeps the last. The periodic evaluation has its own starts (seed 12345), never "
+        "the evaluation's",
         paper=False,
         authors=False,
     )

@@ -153,6 +153,11 @@ class Trainer:
             self._save_policy("policy_last.pt")
             self._save_policy("policy.pt", self.best)
         else:
+            if self.cfg.keep_best:
+                self.log.event(
+                    f"keep_best: no periodic evaluation had at most {self.cfg.best_max_pairs} colliding pairs per "
+                    "step over its last 100 steps; policy.pt is the last actor"
+                )
             self._save_policy("policy.pt")
         summary = self.summary()
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -343,18 +348,17 @@ class Trainer:
         out["mean/pairs_last_100"] = sum(r.collisions_per_step_last_100 for r in results) / len(results)
         return out
 
-    def _best_key(self, row: dict) -> tuple:
-        """Rank an evaluation: collision-free enough first, by coverage; else by fewest late collisions, then
-        coverage. A NaN ranks last."""
+    def _eligible(self, row: dict) -> bool:
+        """keep_best considers an evaluation with at most best_max_pairs late collisions (a NaN never)."""
         pairs, m1 = row["mean/pairs_last_100"], row["mean/m1"]
-        if math.isnan(pairs) or math.isnan(m1):
-            return (False, -math.inf, -math.inf)
-        safe = pairs <= self.cfg.best_max_pairs
-        return (True, m1, 0.0) if safe else (False, -pairs, m1)
+        return not (math.isnan(pairs) or math.isnan(m1)) and pairs <= self.cfg.best_max_pairs
 
     def _consider_best(self, row: dict) -> None:
-        """keep_best: remember the actor of an evaluation that ranks above every earlier one."""
-        if not self.cfg.keep_best or (self.best is not None and self._best_key(row) <= self._best_key(self.best)):
+        """keep_best: remember the actor of an eligible evaluation that covers more than every earlier one
+        (ties keep the earlier). With none eligible the run ships its last actor, as without keep_best."""
+        if not self.cfg.keep_best or not self._eligible(row):
+            return
+        if self.best is not None and row["mean/m1"] <= self.best["mean/m1"]:
             return
         actor = {k: v.detach().clone() for k, v in self.learner.actor.state_dict().items()}
         keys = ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")
