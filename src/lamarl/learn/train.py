@@ -39,6 +39,8 @@ from lamarl.runs import claim_run_dir
 from lamarl.tasks.assembly import AssemblyTask
 
 LOSSES = ("critic_loss", "actor_loss", "q_mean", "prior_loss")
+#: what a kept best evaluation records (beside its actor's weights and provenance)
+BEST_KEYS = ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")
 DISCRIMINATOR_LOSSES = ("disc_loss", "disc_accuracy_policy", "disc_accuracy_expert")
 
 
@@ -361,9 +363,8 @@ class Trainer:
         if self.best is not None and row["mean/m1"] <= self.best["mean/m1"]:
             return
         actor = {k: v.detach().clone() for k, v in self.learner.actor.state_dict().items()}
-        keys = ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")
         # provenance now: after a resume the command and commit that trained this actor are still the header's
-        self.best = {**{k: row[k] for k in keys}, "actor": actor, "provenance": provenance()}
+        self.best = {**{k: row[k] for k in BEST_KEYS}, "actor": actor, "provenance": provenance()}
         self._save_policy("policy_best.pt", self.best)
         self.log.event(
             f"best periodic evaluation so far at episode {row['episode']}: mean M1 {row['mean/m1']:.4f}, "
@@ -453,9 +454,8 @@ class Trainer:
         else:
             best_file.unlink(missing_ok=True)
         for path in (self.run_dir / "policies").glob("episode_*.pt"):
-            if int(path.stem.split("_")[-1]) > self.episode or (
-                self.eval_due and int(path.stem.split("_")[-1]) == self.episode
-            ):
+            episode = int(path.stem.split("_")[-1])
+            if episode > self.episode or (self.eval_due and episode == self.episode):
                 path.unlink()
 
     @classmethod
@@ -479,7 +479,7 @@ class Trainer:
         if best is not None:
             selection = {
                 "selected": "best periodic evaluation",
-                "selection": {k: best[k] for k in ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")},
+                "selection": {k: best[k] for k in BEST_KEYS},
                 "episodes_trained": self.episode,
             }
             made_by = best.get("provenance") or made_by
@@ -513,11 +513,7 @@ class Trainer:
             "timing_seconds": self.timing,
             "final_eval": self.last_eval,
             "policy": "best" if self.best is not None else "last",
-            "best_eval": (
-                {k: self.best[k] for k in ("episode", "mean/m1", "mean/m2", "mean/pairs_last_100")}
-                if self.best is not None
-                else None
-            ),
+            "best_eval": {k: self.best[k] for k in BEST_KEYS} if self.best is not None else None,
         }
 
 
