@@ -81,7 +81,6 @@ class RunLog:
 
     def _append(self, name: str, row: dict) -> None:
         path = self.run_dir / name
-        fields = list(row)
         header = None
         if path.exists():  # a run resumed by a newer version keeps its file's columns (a new one is left out)
             with open(path, newline="") as fh:
@@ -89,11 +88,9 @@ class RunLog:
             if not header or header[0] != "episode":  # empty, or cut before its header by a crash
                 _set_aside(path)
                 header = None
-        new = header is None
-        fields = header or fields
         with open(path, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=fields, restval="", extrasaction="ignore")
-            if new:
+            writer = csv.DictWriter(fh, fieldnames=header or list(row), restval="", extrasaction="ignore")
+            if header is None:
                 writer.writeheader()
             writer.writerow(row)
 
