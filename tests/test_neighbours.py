@@ -136,11 +136,9 @@ def test_a_large_swarm_perceives_and_acts_the_same_from_the_list(seed, steps):
     torch.testing.assert_close(listed.observation(), dense.observation(), atol=1e-5, rtol=1e-5)
     ms = MeanShiftController()
     if slack == 0:  # Mean-shift's force sums over the same partners
-        # the pair matrix comes from torch.cdist, whose |a|^2 + |b|^2 - 2ab form is off by ~1e-4 relative
-        # for robots 5 cm apart at 2 m from the origin; the list's explicit formula is not
+        # both give a pair the same distance; only the order of the sums over partners differs
         a_list, a_dense = ms(listed), ms(dense)
-        torch.testing.assert_close(a_list, a_dense, atol=1e-2, rtol=0)
-        assert float((a_list - a_dense).abs().median()) < 1e-4
+        torch.testing.assert_close(a_list, a_dense, atol=1e-5, rtol=0)
         rim = boundary_cells(dense.cells, dense.cell_valid, dense.l_cell)
         assert torch.equal(collision_places(listed.state, rim), collision_places(dense.state, rim))
     for task in (dense, listed):
@@ -187,5 +185,4 @@ def test_a_controller_reaching_past_the_list_falls_back_to_every_pair():
     assert listed.perception.pair_reach.tolist() == [0.25] and torch.isinf(dense.perception.pair_reach).all()
     ms = MeanShiftController()
     a_dense, a_list = ms(dense), ms(listed)
-    torch.testing.assert_close(a_list, a_dense, atol=1e-2, rtol=0)  # cdist's rounding, as above
-    assert float((a_list - a_dense).abs().median()) < 1e-4
+    torch.testing.assert_close(a_list, a_dense, atol=1e-5, rtol=0)  # the order of the sums, as above

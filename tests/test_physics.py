@@ -12,9 +12,13 @@ import pydantic
 import pytest
 import torch
 
-from lamarl.sim.physics import PhysicsConfig, contact_forces, integrate, wall_forces
+from lamarl.jit import kernel
+from lamarl.sim.physics import PhysicsConfig, _compiled, contact_forces, integrate, integrate_torch, wall_forces
 
 CFG = PhysicsConfig()
+COMPILED = kernel("lamarl.sim.physics_kernel", "integrate_kernel")
+# every integration test runs both steps: the dispatching one (the compiled loop on CPU float32) and torch's
+STEPS = pytest.mark.parametrize("integrate", [integrate, integrate_torch], ids=["integrate", "torch"])
 
 
 def t(x):
@@ -124,7 +128,8 @@ def test_no_wall_force_away_from_walls():
     assert torch.count_nonzero(wall_forces(pos, vel, CFG)) == 0
 
 
-def test_walls_hold_a_robot_pushed_outwards():
+@STEPS
+def test_walls_hold_a_robot_pushed_outwards(integrate):
     pos = t([[[2.2, -2.2]]])
     vel = torch.zeros(1, 1, 2)
     push = t([[[1.0, -1.0]]])  # full force towards the bottom-right corner, forever
@@ -143,7 +148,8 @@ def test_walls_hold_a_robot_pushed_outwards():
     assert float(vel.abs().max()) < 1e-3
 
 
-def test_wall_impact_at_full_speed_by_hand():
+@STEPS
+def test_wall_impact_at_full_speed_by_hand(integrate):
     # just outside the contact band (2.365), at v_max, pushed outwards
     pos, vel, push = t([[[2.364, 0.0]]]), t([[[0.8, 0.0]]]), t([[[1.0, 0.0]]])
     pos, vel = integrate(pos, vel, push, CFG)
@@ -160,7 +166,8 @@ def test_wall_impact_at_full_speed_by_hand():
 
 
 # ---------------------------------------------------------------------------------------------- integration
-def test_semi_implicit_euler_one_step_by_hand():
+@STEPS
+def test_semi_implicit_euler_one_step_by_hand(integrate):
     pos = t([[[0.1, -0.2]]])
     vel = t([[[0.3, 0.1]]])
     act = t([[[0.5, -1.0]]])
@@ -170,7 +177,8 @@ def test_semi_implicit_euler_one_step_by_hand():
     torch.testing.assert_close(p1, t([[[0.135, -0.2]]]))
 
 
-def test_mass_and_dt_enter_the_step():
+@STEPS
+def test_mass_and_dt_enter_the_step(integrate):
     cfg = PhysicsConfig(mass=2.0, dt=0.2)
     p1, v1 = integrate(t([[[0.0, 0.0]]]), t([[[0.1, 0.0]]]), t([[[1.0, 0.5]]]), cfg)
     # v' = (0.1 + 0.5*0.2, 0 + 0.25*0.2) = (0.2, 0.05) ; p' = v' * 0.2 = (0.04, 0.01)
@@ -178,7 +186,8 @@ def test_mass_and_dt_enter_the_step():
     torch.testing.assert_close(p1, t([[[0.04, 0.01]]]))
 
 
-def test_velocity_clip_is_per_component():
+@STEPS
+def test_velocity_clip_is_per_component(integrate):
     pos = torch.zeros(1, 1, 2)
     p1, v1 = integrate(pos, t([[[0.75, -0.75]]]), t([[[1.0, -1.0]]]), CFG)
     # 0.85 -> 0.8 on each axis: speed 0.8*sqrt(2) > 0.8 is allowed (component clip, not norm clip)
@@ -188,7 +197,8 @@ def test_velocity_clip_is_per_component():
     torch.testing.assert_close(v2, t([[[0.6, 0.0]]]))  # below the clip: untouched
 
 
-def test_contact_enters_integration():
+@STEPS
+def test_contact_enters_integration(integrate):
     pos = t([[[0.0, 0.0], [0.05, 0.0]]])
     p1, v1 = integrate(pos, torch.zeros(1, 2, 2), torch.zeros(1, 2, 2), CFG)
     # F = -+0.6 -> v = -+0.06 -> p moves by -+0.006
@@ -196,7 +206,8 @@ def test_contact_enters_integration():
     torch.testing.assert_close(p1, t([[[-0.006, 0.0], [0.056, 0.0]]]), atol=1e-6, rtol=1e-5)
 
 
-def test_integrate_does_not_modify_inputs_and_keeps_shape():
+@STEPS
+def test_integrate_does_not_modify_inputs_and_keeps_shape(integrate):
     pos = torch.rand(4, 7, 2)
     vel = torch.rand(4, 7, 2) - 0.5
     act = torch.rand(4, 7, 2) * 2 - 1
@@ -205,3 +216,31 @@ def test_integrate_does_not_modify_inputs_and_keeps_shape():
     assert p1.shape == (4, 7, 2) and v1.shape == (4, 7, 2)
     torch.testing.assert_close(pos, pos0, rtol=0, atol=0)
     torch.testing.assert_close(vel, vel0, rtol=0, atol=0)
+
+
+@pytest.mark.skipif(COMPILED is None, reason="numba is not installed")
+@pytest.mark.parametrize("spread", [0.25, 0.6, 2.45])
+def test_the_compiled_step_is_the_torch_step_within_float32_rounding(spread):
+    """Crowds where robots touch several others at once and robots pressed into the walls: the loop
+    sums a robot's contacts in index order, torch in its own, so the last bit may differ."""
+    g = torch.Generator().manual_seed(int(spread * 100))
+    pos = (torch.rand(64, 30, 2, generator=g) * 2 - 1) * spread
+    vel = torch.rand(64, 30, 2, generator=g) * 1.6 - 0.8
+    act = torch.rand(64, 30, 2, generator=g) * 2 - 1
+    assert _compiled(pos, vel, act, "auto")
+    p_torch, v_torch = integrate_torch(pos, vel, act, CFG)
+    p_loop, v_loop = COMPILED(pos, vel, act, CFG)
+    assert bool((contact_forces(pos, CFG) != 0).any())  # contacts happened
+    torch.testing.assert_close(p_loop, p_torch, atol=3e-7, rtol=0)
+    torch.testing.assert_close(v_loop, v_torch, atol=3e-7, rtol=0)
+
+
+def test_the_step_falls_back_to_torch_where_the_loop_cannot_serve():
+    pos = torch.rand(1, 5, 2, requires_grad=True)
+    vel, act = torch.zeros(1, 5, 2), torch.zeros(1, 5, 2)
+    assert not _compiled(pos, vel, act, "auto")  # a gradient is wanted
+    p1, _ = integrate(pos, vel, act, CFG)
+    p1.sum().backward()
+    assert pos.grad is not None
+    assert not _compiled(pos.detach().double(), vel.double(), act.double(), "auto")  # float64
+    assert not _compiled(pos.detach(), vel, act, "list")  # the neighbour list's contacts

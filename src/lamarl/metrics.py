@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import torch
 
+from lamarl.sim.neighbours import pair_distances
+
 
 def _check(pos: torch.Tensor, cells: torch.Tensor, cell_valid: torch.Tensor) -> None:
     if pos.ndim != 3 or pos.shape[-1] != 2:
@@ -65,7 +67,7 @@ def official_uniformity_of_counts(counts: torch.Tensor) -> torch.Tensor:
 
 
 def collision_pairs(pos: torch.Tensor, r_avoid: float) -> torch.Tensor:
-    """``[E]`` number of robot pairs closer than ``2 r_avoid``."""
-    d = torch.cdist(pos, pos)
+    """``[E]`` number of robot pairs closer than ``2 r_avoid``, from the task's distances."""
+    d = pair_distances(pos)
     close = torch.triu(d < 2.0 * r_avoid, diagonal=1)
     return close.sum((1, 2))

@@ -10,6 +10,7 @@ import math
 
 import torch
 
+from lamarl.sim.neighbours import pair_distances
 from lamarl.tasks.base import StateView
 
 
@@ -37,9 +38,7 @@ def pairs_within(state: StateView, radius: float) -> tuple[torch.Tensor | None, 
     p = state.perception
     if float(p.pair_reach.min()) >= radius:
         return p.pair_ids, p.pair_dist
-    pos = state.position
-    eye = torch.eye(pos.shape[1], dtype=torch.bool, device=pos.device)
-    return None, torch.cdist(pos, pos).masked_fill(eye, math.inf)
+    return None, pair_distances(state.position)
 
 
 def spring_repulsion(

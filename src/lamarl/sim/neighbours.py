@@ -7,8 +7,8 @@ Robots are bucketed into square cells of side >= the radius. Each robot tests th
 block of cells.
 
 The list is exact: it holds every robot within the radius, whatever the density. Its width K is the
-largest neighbour count of the step. Distances use the explicit formula ``sqrt(dx^2 + dy^2)``. The pair
-matrix of small swarms (``torch.cdist``) may differ from it in the last bits.
+largest neighbour count of the step. Distances use the explicit formula ``sqrt(dx^2 + dy^2)``, as the pair
+matrix of small swarms does (:func:`pair_distances`): both give the same number for the same pair.
 """
 
 from __future__ import annotations
@@ -27,6 +27,25 @@ def use_list(n_robots: int, mode: str = "auto") -> bool:
     if mode not in ("auto", "dense", "list"):
         raise ValueError(f"pairs must be auto, dense or list, got {mode!r}")
     return mode == "list" or (mode == "auto" and n_robots >= LIST_MIN_ROBOTS)
+
+
+def pair_distances(pos: torch.Tensor) -> torch.Tensor:
+    """The pair matrix ``[E, N, N]`` of robot-robot distances (m), inf on the diagonal.
+
+    The explicit formula, so that a pair has the distance :func:`within_radius` gives it (``torch.cdist``
+    takes ``|a|^2 + |b|^2 - 2ab`` from N = 25 on, off by ~1e-6 m). On the CPU a compiled loop writes the
+    squared distances and torch takes their roots, 4x faster at 1024 envs of 30 robots.
+    """
+    E, N, _ = pos.shape
+    compiled = kernel("lamarl.sim.neighbours_kernel", "pair_squared") if pos.device.type == "cpu" else None
+    if compiled is not None and pos.dtype == torch.float32 and not pos.requires_grad:
+        sq = torch.empty(E, N, N, dtype=torch.float32)
+        compiled(pos.detach().contiguous().numpy(), sq.numpy())
+        return torch.sqrt_(sq)
+    x, y = pos[..., 0], pos[..., 1]
+    dx, dy = x.unsqueeze(2) - x.unsqueeze(1), y.unsqueeze(2) - y.unsqueeze(1)
+    eye = torch.eye(N, dtype=torch.bool, device=pos.device)
+    return torch.sqrt(dx * dx + dy * dy).masked_fill(eye, float("inf"))
 
 
 def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,6 +20,20 @@ _f32 = np.float32
 
 
 @_jit
+def pair_squared(pos, out):
+    """Squared robot-robot distances ``[E, N, N]`` into ``out``, inf on the diagonal (for
+    :func:`lamarl.sim.neighbours.pair_distances`; float32 products and sum, as torch's)."""
+    E, N, _ = pos.shape
+    for e in range(E):
+        for i in range(N):
+            px, py = pos[e, i, 0], pos[e, i, 1]
+            for j in range(N):
+                dx = px - pos[e, j, 0]
+                dy = py - pos[e, j, 1]
+                out[e, i, j] = dx * dx + dy * dy if j != i else _f32(np.inf)
+
+
+@_jit
 def _candidates(pos, extent, G):
     """Each robot's candidates, the other robots of its 3 x 3 block of cells, as flat ids and squared
     distances with per-robot offsets [E*N+1]. Robots are sorted by cell, and each cell of a block is found

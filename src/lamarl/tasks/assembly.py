@@ -57,7 +57,7 @@ from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
 from lamarl.jit import kernel
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
-from lamarl.sim.neighbours import use_list, within_radius
+from lamarl.sim.neighbours import pair_distances, use_list, within_radius
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
 from lamarl.tasks.sensing import (
@@ -517,9 +517,7 @@ class AssemblyTask:
             pair_ids, pair = within_radius(pos, reach, cfg.physics.arena_half)
         else:
             reach = math.inf
-            pair_ids, pair = None, torch.cdist(pos, pos)
-            eye = torch.eye(N, dtype=torch.bool, device=self.device)
-            pair = pair.masked_fill(eye, math.inf)
+            pair_ids, pair = None, pair_distances(pos)
         k = min(cfg.n_hn, N - 1, pair.shape[-1])
         if k > 0:
             if pair_ids is None:
