@@ -18,6 +18,7 @@ from conftest import make_task, pairs
 from lamarl.controllers import MeanShiftController, RandomController
 from lamarl.errors import ConfigError, InfeasibleShape
 from lamarl.functions.api import RobotAPI, snapshot_from_task
+from lamarl.jit import kernel
 from lamarl.shapes import get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 from lamarl.tasks.base import Perception
@@ -530,3 +531,21 @@ def test_observation_is_built_once_per_state_and_again_after_any_change():
     assert torch.equal(task.observation(), fresh())
     task.reset(seed=3, env_index=[1])  # a partial reset: a new perception
     assert torch.equal(task.observation(), fresh())
+
+
+@pytest.mark.skipif(kernel("lamarl.tasks.observation_kernel", "observation_kernel") is None, reason="no numba")
+@pytest.mark.parametrize("layout", ["paper", "official"])
+@pytest.mark.parametrize("n_robots,n_hn", [(30, 6), (4, 6), (1, 6), (30, 0)])
+def test_the_compiled_observation_is_torchs_bit_for_bit(layout, n_robots, n_hn):
+    """Random rollouts with partial resets, fewer robots than neighbour slots, no slots: the same numbers,
+    signed zeros included (a zero mask times a negative difference is -0.0 in both)."""
+    cfg = AssemblyConfig(n_robots=n_robots, n_hn=n_hn, obs_layout=layout, shapes=("R", "L"), max_steps=None)
+    task = AssemblyTask(cfg, n_envs=3)
+    task.reset(seed=4)
+    g = torch.Generator().manual_seed(5)
+    for t in range(80):
+        task.step(torch.rand(3, n_robots, 2, generator=g) * 2 - 1)
+        if t == 40:
+            task.reset(seed=6, env_index=[0, 2])
+        compiled, eager = task._build_observation(), task._observation_torch()
+        assert torch.equal(compiled, eager) and torch.equal(compiled.signbit(), eager.signbit()), t

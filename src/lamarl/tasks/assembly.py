@@ -600,6 +600,15 @@ class AssemblyTask:
         return obs
 
     def _build_observation(self) -> torch.Tensor:
+        """On the CPU the compiled loop of :mod:`lamarl.tasks.observation_kernel` (the same numbers)."""
+        compiled = (
+            kernel("lamarl.tasks.observation_kernel", "observation_kernel") if self.device.type == "cpu" else None
+        )
+        if compiled is not None:
+            return compiled(self.pos, self.vel, self.perception, self.config.obs_layout == "official")
+        return self._observation_torch()
+
+    def _observation_torch(self) -> torch.Tensor:
         cfg, p = self.config, self.perception
         E, N = self.n_envs, cfg.n_robots
         safe = p.neighbor_ids.clamp_min(0)
