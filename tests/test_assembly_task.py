@@ -549,3 +549,11 @@ def test_the_compiled_observation_is_torchs_bit_for_bit(layout, n_robots, n_hn):
             task.reset(seed=6, env_index=[0, 2])
         compiled, eager = task._build_observation(), task._observation_torch()
         assert torch.equal(compiled, eager) and torch.equal(compiled.signbit(), eager.signbit()), t
+
+
+def test_an_observation_of_a_differentiable_state_keeps_its_gradient():
+    task = AssemblyTask(AssemblyConfig(n_robots=5, shapes=("R",)), n_envs=1)
+    task.reset(seed=0)
+    task.pos = task.pos.clone().requires_grad_(True)
+    obs = task._build_observation()
+    assert obs.requires_grad and torch.equal(obs.detach(), task._observation_torch().detach())

@@ -7,7 +7,7 @@ import torch
 
 from lamarl.controllers import MeanShiftController
 from lamarl.evaluate import boundary_cells, collision_places
-from lamarl.sim.neighbours import pair_values, use_list, within_radius, within_radius_torch
+from lamarl.sim.neighbours import pair_distances, pair_values, use_list, within_radius, within_radius_torch
 from lamarl.sim.neighbours_kernel import within_radius_kernel
 from lamarl.sim.physics import PhysicsConfig, contact_forces
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
@@ -186,3 +186,16 @@ def test_a_controller_reaching_past_the_list_falls_back_to_every_pair():
     ms = MeanShiftController()
     a_dense, a_list = ms(dense), ms(listed)
     torch.testing.assert_close(a_list, a_dense, atol=1e-5, rtol=0)  # the order of the sums, as above
+
+
+def test_pair_distances_are_the_lists_and_differentiable():
+    g = torch.Generator().manual_seed(8)
+    pos = torch.rand(3, 40, 2, generator=g) * 1.5
+    d = pair_distances(pos)
+    assert torch.isinf(d.diagonal(dim1=1, dim2=2)).all()
+    ids, dist = within_radius(pos, 0.3, 2.4)
+    listed = torch.gather(d, 2, ids.clamp_min(0)).masked_fill(ids < 0, float("inf"))
+    assert torch.equal(listed, dist)  # the same number for the same pair, bit for bit
+    wanted = pos.clone().requires_grad_(True)
+    pair_distances(wanted).masked_fill(torch.eye(40, dtype=torch.bool), 0.0).sum().backward()
+    assert torch.isfinite(wanted.grad).all() and torch.equal(pair_distances(wanted).detach(), d)

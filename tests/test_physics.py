@@ -244,3 +244,16 @@ def test_the_step_falls_back_to_torch_where_the_loop_cannot_serve():
     assert pos.grad is not None
     assert not _compiled(pos.detach().double(), vel.double(), act.double(), "auto")  # float64
     assert not _compiled(pos.detach(), vel, act, "list")  # the neighbour list's contacts
+
+
+def test_broadcast_shapes_take_the_torch_step():
+    """The loop neither broadcasts nor checks bounds: an action or velocity of another shape goes to torch."""
+    g = torch.Generator().manual_seed(7)
+    pos = torch.rand(8, 10, 2, generator=g) * 0.4
+    vel = torch.rand(8, 10, 2, generator=g) - 0.5
+    one_action = torch.full((1, 10, 2), 0.5)
+    for v, a in ((vel, one_action), (vel, torch.tensor([0.5, 0.5])), (vel[:1], one_action.expand(8, 10, 2))):
+        assert not _compiled(pos, v, a, "auto")
+        p1, v1 = integrate(pos, v, a, CFG)
+        p2, v2 = integrate_torch(pos, v, a, CFG)
+        assert torch.equal(p1, p2) and torch.equal(v1, v2) and p1.shape == (8, 10, 2)

@@ -34,7 +34,8 @@ def pair_distances(pos: torch.Tensor) -> torch.Tensor:
 
     The explicit formula, so that a pair has the distance :func:`within_radius` gives it (``torch.cdist``
     takes ``|a|^2 + |b|^2 - 2ab`` from N = 25 on, off by ~1e-6 m). On the CPU a compiled loop writes the
-    squared distances and torch takes their roots, 4x faster at 1024 envs of 30 robots.
+    squared distances and torch takes their roots (torch's float32 root, which is not always correctly
+    rounded, is what both versions and the neighbour list share), 4x faster at 1024 envs of 30 robots.
     """
     E, N, _ = pos.shape
     compiled = kernel("lamarl.sim.neighbours_kernel", "pair_squared") if pos.device.type == "cpu" else None
@@ -45,7 +46,8 @@ def pair_distances(pos: torch.Tensor) -> torch.Tensor:
     x, y = pos[..., 0], pos[..., 1]
     dx, dy = x.unsqueeze(2) - x.unsqueeze(1), y.unsqueeze(2) - y.unsqueeze(1)
     eye = torch.eye(N, dtype=torch.bool, device=pos.device)
-    return torch.sqrt(dx * dx + dy * dy).masked_fill(eye, float("inf"))
+    # the diagonal's root taken of 1, not 0: a gradient through sqrt(0) would be NaN
+    return torch.sqrt((dx * dx + dy * dy).masked_fill(eye, 1.0)).masked_fill(eye, float("inf"))
 
 
 def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -81,10 +81,14 @@ def integrate_torch(
 
 
 def _compiled(pos: torch.Tensor, vel: torch.Tensor, action: torch.Tensor, pairs: str) -> bool:
-    """Whether the compiled step applies: CPU float32 tensors, no gradient wanted, the pair matrix."""
+    """Whether the compiled step applies: CPU float32 tensors of one shape ``[E, N, 2]`` (the loop neither
+    broadcasts nor checks bounds), no gradient wanted, the pair matrix."""
     tensors = (pos, vel, action)
     return (
-        all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+        pos.dim() == 3
+        and pos.shape[-1] == 2
+        and vel.shape == pos.shape == action.shape
+        and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
         and not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
         and not use_list(pos.shape[1], pairs)
         and kernel("lamarl.sim.physics_kernel", "integrate_kernel") is not None

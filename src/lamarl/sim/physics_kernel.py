@@ -3,10 +3,12 @@
 In torch a step is about 25 small operations over ``[E, N, N, 2]`` and ``[E, N, 2]`` tensors: at one env of
 30 robots it costs ~90 µs of dispatch for ~2 µs of arithmetic, and at 1024 envs it writes and reads the
 pair tensor several times. The loop visits each pair once and keeps nothing. It makes the same float32
-operations in the same order as the torch code, except two: the contact forces on a robot are summed over
-its partners in index order (torch's reduction order is its own), and the square root is numba's. Both
-change only the last bits, and only of a robot touching three or more others (adding a zero is exact):
-``tests/test_physics.py`` compares the two within float32 rounding.
+operations in the same order as the torch code, except two, which change only the last bits of a robot in
+contact: a pair's distance is ``sqrt(dx^2 + dy^2)`` correctly rounded (torch's ``vector_norm`` differs
+from it in the last bit for ~9 % of pairs), and the contact forces on a robot are summed over its partners
+in index order (torch's reduction order is its own). ``tests/test_physics.py`` compares the two within
+float32 rounding. A NaN position poisons only its own robot here, where torch's 0 x NaN spreads it to its
+env; the task refuses non-finite actions before either runs.
 """
 
 from __future__ import annotations

@@ -601,10 +601,11 @@ class AssemblyTask:
 
     def _build_observation(self) -> torch.Tensor:
         """On the CPU the compiled loop of :mod:`lamarl.tasks.observation_kernel` (the same numbers)."""
+        grad = torch.is_grad_enabled() and (self.pos.requires_grad or self.vel.requires_grad)
         compiled = (
             kernel("lamarl.tasks.observation_kernel", "observation_kernel") if self.device.type == "cpu" else None
         )
-        if compiled is not None:
+        if compiled is not None and not grad:  # the loop writes plain numbers: no gradient flows through it
             return compiled(self.pos, self.vel, self.perception, self.config.obs_layout == "official")
         return self._observation_torch()
 
