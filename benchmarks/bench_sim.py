@@ -241,6 +241,14 @@ def simulator_table(args, device: torch.device, gen: torch.Generator, kw: dict, 
                 results[("task", N, E)] = s
                 cells += [fmt_rate(s, E, N), f"{s * 1e3:.2f}"]
             print(f"| {N} | {E} | " + " | ".join(cells) + " |", flush=True)
+    one, wide = results.get(("task", 30, 1)), [(E, s) for (k, N, E), s in results.items() if (k, N) == ("task", 30)]
+    wide = [(E, s) for E, s in wide if E >= 1024]
+    if one is not None and wide:
+        E, s = min(wide, key=lambda es: es[1] / es[0])
+        print(
+            f"\nGoals (issue 12), task.step with observations at N = 30: one env {one * 1e3:.2f} ms/step "
+            f"(goal <= 0.5); {E * 30 / s / 1e3:,.0f} k robot-steps/s at {E} envs (goal >= 1,000 k)."
+        )
 
 
 def controller_table(device: torch.device, kw: dict, results: dict) -> None:

@@ -116,10 +116,11 @@ def task_pair(seed: int, steps: int) -> tuple[AssemblyTask, AssemblyTask]:
     return dense, listed
 
 
-def near_threshold(task: AssemblyTask, radius: float, tol: float = 1e-5) -> int:
-    """Pairs whose distance is within ``tol`` of ``radius``: the two distance formulas may split them."""
-    d = task.perception.pair_dist
-    return int(((d - radius).abs() < tol).sum())
+def tied_robots(task: AssemblyTask) -> torch.Tensor:
+    """``[E, N]`` robots with two partners at the very same distance among their nearest n_hn + 1: top-k
+    (the matrix) and the list's id order may rank those two either way."""
+    near = torch.sort(task.perception.pair_dist, dim=-1).values[..., : task.config.n_hn + 1]
+    return ((near[..., 1:] == near[..., :-1]) & torch.isfinite(near[..., 1:])).any(-1)
 
 
 @pytest.mark.slow
@@ -128,14 +129,15 @@ def test_a_large_swarm_perceives_and_acts_the_same_from_the_list(seed, steps):
     dense, listed = task_pair(seed, steps)
     assert dense.pairs == "dense" and listed.pairs == "list"
     pd, pl = dense.perception, listed.perception
-    cfg = dense.config
-    slack = near_threshold(dense, 2 * cfg.r_avoid) + near_threshold(dense, cfg.r_sense)
-    assert int((pd.neighbor_ids != pl.neighbor_ids).any(-1).sum()) <= 2 * slack  # ties and thresholds aside
-    assert abs(int(pd.n_collision_pairs) - int(pl.n_collision_pairs)) <= slack
+    # one distance formula: the same pairs on either side of every threshold, the same neighbours but for ties
+    differ = (pd.neighbor_ids != pl.neighbor_ids).any(-1)
+    assert not (differ & ~tied_robots(dense)).any()
+    assert int(pd.n_collision_pairs) == int(pl.n_collision_pairs)
+    assert torch.equal(pd.collisions, pl.collisions)
     assert int(pd.n_collision_pairs) > 0 or steps == 0
-    torch.testing.assert_close(listed.observation(), dense.observation(), atol=1e-5, rtol=1e-5)
     ms = MeanShiftController()
-    if slack == 0:  # Mean-shift's force sums over the same partners
+    if not differ.any():  # the same neighbours in the same order; Mean-shift's force sums over the same partners
+        assert torch.equal(listed.observation(), dense.observation())
         # both give a pair the same distance; only the order of the sums over partners differs
         a_list, a_dense = ms(listed), ms(dense)
         torch.testing.assert_close(a_list, a_dense, atol=1e-5, rtol=0)
