@@ -8,7 +8,6 @@ values worked out by hand. Default sensing: r_sense 0.4, r_avoid 0.1 (collision 
 from __future__ import annotations
 
 import math
-from dataclasses import fields
 
 import pydantic
 import pytest
@@ -21,7 +20,6 @@ from lamarl.functions.api import RobotAPI, snapshot_from_task
 from lamarl.jit import kernel
 from lamarl.shapes import get_shape
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
-from lamarl.tasks.base import Perception
 
 # Hand-built scene used by several tests (l_cell = 0.1: "inside" = nearest cell closer than 0.0707).
 #   r0 (0, 0)    v (0.1, 0)   nearest cell c0 at 0.03 -> inside
@@ -208,9 +206,9 @@ def test_set_target_refreshes_the_perception():
     for env_index in ([1], None):
         task.set_target(1, 0.5, (0.3, 0.0), env_index=env_index)
         fresh = task.perceive()  # the official pick draws nothing: perceiving again gives the same
-        for f in fields(Perception):
-            kept, again = getattr(task.perception, f.name), getattr(fresh, f.name)
-            assert (kept is again is None) or torch.equal(kept, again), f.name
+        for name, kept in task.perception.tensors().items():
+            again = getattr(fresh, name)
+            assert (kept is again is None) or torch.equal(kept, again), name
 
 
 def test_fewer_neighbours_kept_than_in_range():

@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
 from lamarl.controllers import MeanShiftController
 from lamarl.evaluate import boundary_cells, collision_places
-from lamarl.sim.neighbours import pair_distances, pair_values, use_list, within_radius, within_radius_torch
+from lamarl.sim.neighbours import (
+    nearest_in_rows,
+    pair_distances,
+    pair_values,
+    use_list,
+    within_radius,
+    within_radius_torch,
+)
+from lamarl.sim.neighbours_kernel import nearest_in_rows as nearest_kernel
 from lamarl.sim.neighbours_kernel import within_radius_kernel
 from lamarl.sim.physics import PhysicsConfig, contact_forces
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
@@ -201,3 +211,24 @@ def test_pair_distances_are_the_lists_and_differentiable():
     wanted = pos.clone().requires_grad_(True)
     pair_distances(wanted).masked_fill(torch.eye(40, dtype=torch.bool), 0.0).sum().backward()
     assert torch.isfinite(wanted.grad).all() and torch.equal(pair_distances(wanted).detach(), d)
+
+
+@pytest.mark.parametrize("n", [30, 100])
+def test_the_nearest_partners_are_a_stable_sorts_first_ties_by_id_nan_last(n):
+    """The compiled pick (ranks for short rows, an insertion for long ones) equals a stable ascending sort:
+    equal distances by robot id, as the neighbour list orders them, and NaN after everything."""
+    g = torch.Generator().manual_seed(n)
+    pair = pair_distances(torch.rand(4, n, 2, generator=g))
+    pair[0, 0, 5] = pair[0, 0, 9] = pair[0, 0, 2] = 0.001  # a three-way tie among the nearest
+    pair[0, 1, 3] = math.nan
+    pair[1, 2, :] = math.nan
+    pair[2, 0, :] = math.inf
+    pair[3] = pair[3].round(decimals=1)  # many ties
+    want_d, want_i = torch.sort(pair, dim=-1, stable=True)
+    for k in (1, 6, n - 1):
+        d, i = torch.empty(4, n, k), torch.empty(4, n, k, dtype=torch.long)
+        nearest_kernel(pair.numpy(), d.numpy(), i.numpy())
+        assert torch.equal(i, want_i[..., :k]), k
+        assert torch.equal(d.nan_to_num(-1.0), want_d[..., :k].nan_to_num(-1.0)), k
+        got_d, got_i = nearest_in_rows(pair, k)
+        assert torch.equal(got_i, i) and torch.equal(got_d.nan_to_num(-1.0), d.nan_to_num(-1.0))

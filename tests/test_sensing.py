@@ -6,7 +6,6 @@ switches."""
 from __future__ import annotations
 
 import math
-from dataclasses import fields
 
 import numpy as np
 import pytest
@@ -14,9 +13,10 @@ import torch
 
 from lamarl.errors import ConfigError, ShapeError
 from lamarl.shapes import Region, get_shape
+from lamarl.sim.distance import root
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 from lamarl.tasks.sensing import CellLattice, SensingRule, random_keys, sense_dense, sense_grid
-from lamarl.tasks.sensing_kernel import sense_grid_kernel, sense_kernel
+from lamarl.tasks.sensing_kernel import sense_grid_kernel, sense_kernel, squared_threshold
 
 
 def twins(cfg: AssemblyConfig, n_envs: int, seed: int, fast: str = "grid"):
@@ -31,11 +31,11 @@ def twins(cfg: AssemblyConfig, n_envs: int, seed: int, fast: str = "grid"):
 
 
 def assert_same(grid: AssemblyTask, dense: AssemblyTask, obs_g, obs_d, where: str):
-    for f in fields(grid.perception):
-        if f.name.startswith("cell_window"):  # the cells tested: a window against every cell, checked below
+    for name, a in grid.perception.tensors().items():
+        if name.startswith("cell_window"):  # the cells tested: a window against every cell, checked below
             continue
-        a, b = getattr(grid.perception, f.name), getattr(dense.perception, f.name)
-        assert (a is b is None) or torch.equal(a, b), f"{where}: perception.{f.name} differs"
+        b = getattr(dense.perception, name)
+        assert (a is b is None) or torch.equal(a, b), f"{where}: perception.{name} differs"
     assert torch.equal(obs_g, obs_d), f"{where}: observation differs"
     # the window holds every cell within r_sense, at the distance dense sensing measures
     # (window cells are distinct: with the same distances and as many within r_sense, they are all of them)
@@ -114,10 +114,10 @@ def test_the_grid_kernel_equals_torch_grid_to_the_last_bit(layout):
         args = (task.lattice, pos, task.grid_world, task.cells, task.cell_valid, task.l_cell, task.shape_index)
         pose = (torch.cos(task.rotation), torch.sin(task.rotation), task.offset, rule, keys)
         want, got = sense_grid(*args, *pose), sense_grid_kernel(*args, *pose)
-        for f in fields(want):
-            a, b = getattr(want, f.name), getattr(got, f.name)
-            assert a.shape == b.shape and a.dtype == b.dtype, f.name
-            assert torch.equal(a, b) or torch.equal(a.nan_to_num(-1.0), b.nan_to_num(-1.0)), f"{f.name}, trial {trial}"
+        for name, a in want.tensors().items():
+            b = getattr(got, name)
+            assert a.shape == b.shape and a.dtype == b.dtype, name
+            assert torch.equal(a, b) or torch.equal(a.nan_to_num(-1.0), b.nan_to_num(-1.0)), f"{name}, trial {trial}"
         assert bool((want.window_dist[:, :40].amin(-1) >= cfg.r_sense).any())  # the boundary search ran
 
 
@@ -164,9 +164,9 @@ def test_the_kernel_compares_thresholds_in_float32_as_torch_does(layout):
         task.pos = torch.tensor([[[0.0, r_sense], [2.0, r_avoid]]])  # d = the float32 threshold exactly
         task.perception = task.perceive()
     kernel, dense = (t.perception for t in tasks)
-    for f in fields(kernel):
-        a, b = getattr(kernel, f.name), getattr(dense, f.name)
-        assert (a is b is None) or torch.equal(a, b), f"perception.{f.name} differs"
+    for name, a in kernel.tensors().items():
+        b = getattr(dense, name)
+        assert (a is b is None) or torch.equal(a, b), f"perception.{name} differs"
     assert kernel.cell_window_dist[0, 0, 0] == r_sense and kernel.cell_window_dist[0, 1, 3] == r_avoid
     assert 0 not in kernel.free_cell_ids[0, 0].tolist()  # at r_sense exactly: not sensed
     assert not bool(kernel.occupied[0, 3])  # at r_avoid exactly: not occupied
@@ -188,9 +188,9 @@ def test_the_kernel_takes_nan_distances_as_torch_does_and_refuses_bad_keys():
     cells = torch.tensor([[[math.nan, 0.0], [0.1, 0.0], [0.2, 0.0]]])
     args = (torch.tensor([[[0.1, 0.0]]]), cells, torch.ones(1, 3, dtype=torch.bool), torch.tensor([0.1]))
     kernel, dense = sense_kernel(*args, rule), sense_dense(*args, rule)
-    for f in fields(kernel):
-        a, b = getattr(kernel, f.name), getattr(dense, f.name)
-        assert torch.equal(a, b) or (f.name == "window_dist" and torch.equal(a.isnan(), b.isnan())), f.name
+    for name, a in kernel.tensors().items():
+        b = getattr(dense, name)
+        assert torch.equal(a, b) or (name == "window_dist" and torch.equal(a.isnan(), b.isnan())), name
     paper = SensingRule(r_avoid=0.05, r_sense=0.5, layout="paper", n_hc=2)
     with pytest.raises(ValueError, match="int64 keys of shape"):
         sense_kernel(*args, paper, keys=None)
@@ -198,3 +198,48 @@ def test_the_kernel_takes_nan_distances_as_torch_does_and_refuses_bad_keys():
         sense_kernel(*args, paper, keys=torch.zeros(1, 2, dtype=torch.int64))
     with pytest.raises(ValueError, match="non-negative int64 keys"):  # they would turn the pick around
         sense_kernel(*args, paper, keys=torch.tensor([[0, -5, 3]]))
+
+
+def test_a_robot_whose_two_nearest_cells_round_to_one_distance_takes_the_first():
+    """Cell 0's squared distance is an ulp above cell 1's, their correctly rounded distances are equal:
+    torch's min over the distances picks cell 0, and so must the kernel, which compares squares."""
+    cells = torch.tensor([[[0.19341542, 0.05089673], [0.19892366, 0.020721458], [1.0, 1.0]]])
+    squares = (cells * cells).sum(-1)[0]
+    assert squares[0] > squares[1] and torch.equal(squares[:2].double().sqrt().float(), squares[[1, 1]].sqrt())
+    rule = SensingRule(r_avoid=0.05, r_sense=0.5, layout="official", n_hc=2)
+    args = (torch.zeros(1, 1, 2), cells, torch.ones(1, 3, dtype=torch.bool), torch.tensor([0.1]))
+    assert int(sense_dense(*args, rule).target_id) == 0
+    assert int(sense_kernel(*args, rule).target_id) == 0
+
+
+@pytest.mark.parametrize("r", [0.1, 0.13, 0.2, 0.26, 0.4, 0.7, 1e-3, 3.0, 123.456])
+def test_a_squared_threshold_decides_as_the_rounded_root_does(r):
+    """sqrt(x) < r exactly when x < squared_threshold(r), for every float32 x near the threshold (numpy's
+    float32 root is correctly rounded, as the kernels' and lamarl.sim.distance's are)."""
+    t = squared_threshold(r)
+    xs = [t]
+    for direction in (0.0, np.inf):
+        x = t
+        for _ in range(40):
+            x = np.nextafter(x, np.float32(direction))
+            xs.append(x)
+    xs = np.array(xs, dtype=np.float32)
+    assert np.array_equal(np.sqrt(xs) < np.float32(r), xs < t)
+    assert torch.equal(root(torch.from_numpy(xs)) < float(np.float32(r)), torch.from_numpy(xs < t))
+
+
+def test_a_squared_threshold_of_no_distance_admits_none():
+    assert squared_threshold(0.0) == 0.0 and squared_threshold(-1.0) == 0.0 and squared_threshold(math.nan) == 0.0
+    assert squared_threshold(math.inf) == np.inf
+
+
+def test_the_kernel_computes_its_distances_when_read_for_the_state_it_sensed():
+    cfg = AssemblyConfig(shapes=("R",), obs_layout="official", max_steps=None)
+    task = AssemblyTask(cfg, n_envs=2, sensing="kernel")
+    task.reset(seed=1)
+    p = task.perception
+    rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc)
+    want = sense_dense(task.pos, task.cells, task.cell_valid, task.l_cell, rule).window_dist
+    assert "cell_window_dist" not in p.__dict__  # not computed yet
+    task.pos.add_(0.25)  # the caller moves the robots in place afterwards
+    assert torch.equal(p.cell_window_dist, want)

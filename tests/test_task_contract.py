@@ -18,7 +18,7 @@ from lamarl.functions.bundle import load_bundle
 from lamarl.learn.networks import Actor
 from lamarl.learn.policy_file import ActorController
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
-from lamarl.tasks.base import Perception, StateView, Task
+from lamarl.tasks.base import StateView, Task
 
 E = 3  # envs per task: enough for a partial reset that leaves some envs alone
 
@@ -82,7 +82,7 @@ def _tensors(state: StateView) -> dict[str, torch.Tensor]:
     """Every tensor a view exposes, its perception's included."""
     out = {f.name: getattr(state, f.name) for f in dataclasses.fields(state) if torch.is_tensor(getattr(state, f.name))}
     p = state.perception
-    out.update({f"perception.{f.name}": getattr(p, f.name) for f in dataclasses.fields(Perception)})
+    out.update({f"perception.{name}": t for name, t in p.tensors().items()})
     return {k: v for k, v in out.items() if v is not None}  # pair_ids: None for the pair matrix
 
 

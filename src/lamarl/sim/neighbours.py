@@ -8,7 +8,8 @@ block of cells.
 
 The list is exact: it holds every robot within the radius, whatever the density. Its width K is the
 largest neighbour count of the step. Distances use the explicit formula ``sqrt(dx^2 + dy^2)``, as the pair
-matrix of small swarms does (:func:`pair_distances`): both give the same number for the same pair.
+matrix of small swarms does (:func:`pair_distances`), the root correctly rounded (:mod:`lamarl.sim.distance`):
+both give the same number for the same pair.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 import torch
 
 from lamarl.jit import kernel
+from lamarl.sim.distance import root
 
 # below this many robots the pair matrix is cheaper; the list makes Mean-shift's closed loop in one env
 # 1.3x faster at 300 robots and 2.5x at 1000 (docs/benchmarks.md)
@@ -33,21 +35,35 @@ def pair_distances(pos: torch.Tensor) -> torch.Tensor:
     """The pair matrix ``[E, N, N]`` of robot-robot distances (m), inf on the diagonal.
 
     The explicit formula, so that a pair has the distance :func:`within_radius` gives it (``torch.cdist``
-    takes ``|a|^2 + |b|^2 - 2ab`` from N = 25 on, off by ~1e-6 m). On the CPU a compiled loop writes the
-    squared distances and torch takes their roots (torch's float32 root, which is not always correctly
-    rounded, is what both versions and the neighbour list share), 4x faster at 1024 envs of 30 robots.
+    takes ``|a|^2 + |b|^2 - 2ab`` from N = 25 on, off by ~1e-6 m), its root correctly rounded
+    (:mod:`lamarl.sim.distance`). On the CPU a compiled loop writes them, 4x faster at 1024 envs of 30 robots.
     """
     E, N, _ = pos.shape
-    compiled = kernel("lamarl.sim.neighbours_kernel", "pair_squared") if pos.device.type == "cpu" else None
+    compiled = kernel("lamarl.sim.neighbours_kernel", "pair_matrix") if pos.device.type == "cpu" else None
     if compiled is not None and pos.dtype == torch.float32 and not pos.requires_grad:
-        sq = torch.empty(E, N, N, dtype=torch.float32)
-        compiled(pos.detach().contiguous().numpy(), sq.numpy())
-        return torch.sqrt_(sq)
+        out = torch.empty(E, N, N, dtype=torch.float32)
+        compiled(pos.detach().contiguous().numpy(), out.numpy())
+        return out
     x, y = pos[..., 0], pos[..., 1]
     dx, dy = x.unsqueeze(2) - x.unsqueeze(1), y.unsqueeze(2) - y.unsqueeze(1)
     eye = torch.eye(N, dtype=torch.bool, device=pos.device)
     # the diagonal's root taken of 1, not 0: a gradient through sqrt(0) would be NaN
-    return torch.sqrt((dx * dx + dy * dy).masked_fill(eye, 1.0)).masked_fill(eye, float("inf"))
+    return root((dx * dx + dy * dy).masked_fill(eye, 1.0)).masked_fill(eye, float("inf"))
+
+
+def nearest_in_rows(pair: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``k`` nearest partners of each robot in the pair matrix ``pair`` ``[E, N, N]``: distances and
+    ids ``[E, N, k]``, nearest first, ties by robot id (as :func:`within_radius` orders them), NaN last.
+    A stable sort has that order; on the CPU a compiled insertion gives it 10x faster than torch's top-k
+    (which has no tie rule) at 1024 envs of 30 robots."""
+    E, N, P = pair.shape
+    compiled = kernel("lamarl.sim.neighbours_kernel", "nearest_in_rows") if pair.device.type == "cpu" else None
+    if compiled is not None and pair.dtype == torch.float32 and not pair.requires_grad and 0 < k <= P:
+        dist, ids = torch.empty(E, N, k, dtype=torch.float32), torch.empty(E, N, k, dtype=torch.long)
+        compiled(pair.detach().contiguous().numpy(), dist.numpy(), ids.numpy())
+        return dist, ids
+    dist, ids = torch.sort(pair, dim=-1, stable=True)
+    return dist[..., :k], ids[..., :k]
 
 
 def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -96,7 +112,7 @@ def within_radius_torch(pos: torch.Tensor, radius: float, extent: float) -> tupl
     cand = torch.where(ok, cand, torch.zeros_like(cand))
     other = torch.gather(pos, 1, cand.reshape(E, -1, 1).expand(-1, -1, 2)).reshape(E, N, 9 * M, 2)
     delta = other - pos.unsqueeze(2)
-    dist = torch.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
+    dist = root(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1])
     self_id = torch.arange(N, device=dev).view(1, N, 1)
     ok &= (cand != self_id) & (dist <= radius) & torch.isfinite(dist)
     K = max(1, int(ok.sum(-1).max()))

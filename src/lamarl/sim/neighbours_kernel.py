@@ -1,12 +1,13 @@
-"""The neighbour list of :func:`lamarl.sim.neighbours.within_radius` as compiled CPU loops (numba).
+"""Robot pairs as compiled CPU loops (numba): the pair matrix, its nearest partners, and the neighbour list
+of :func:`lamarl.sim.neighbours.within_radius`.
 
-A sort buckets the robots into the same square cells the torch version uses (sides a little wider than the
-radius); each robot's candidates are the robots of its 3 x 3 block; torch takes the square roots of their
-squared distances (so that they are torch's numbers: its vectorised float32 square root is not always
-correctly rounded, and a distance compared with the radius must be the same number in both versions); an
-insertion sort keeps those within the radius, nearest first, ties by robot id. The torch version needs an
-argsort, two binary searches and two sorts over ``[E, N, 9 M]`` candidates (``M`` the fullest cell's count);
-this is two passes over the candidates. ``tests/test_neighbours.py`` checks that both give the same lists.
+The list: a sort buckets the robots into the same square cells the torch version uses (sides a little
+wider than the radius); each robot's candidates are the robots of its 3 x 3 block; their distances' roots
+are correctly rounded, as the torch version's (:mod:`lamarl.sim.distance`: a distance compared with the
+radius must be the same number in both versions); an insertion sort keeps those within the radius,
+nearest first, ties by robot id. The torch version needs an argsort, two binary searches and two sorts
+over ``[E, N, 9 M]`` candidates (``M`` the fullest cell's count); this is two passes over the candidates.
+``tests/test_neighbours.py`` checks that both give the same lists.
 """
 
 from __future__ import annotations
@@ -20,9 +21,9 @@ _f32 = np.float32
 
 
 @_jit
-def pair_squared(pos, out):
-    """Squared robot-robot distances ``[E, N, N]`` into ``out``, inf on the diagonal (for
-    :func:`lamarl.sim.neighbours.pair_distances`; float32 products and sum, as torch's)."""
+def pair_matrix(pos, out):
+    """Robot-robot distances ``[E, N, N]`` into ``out``, inf on the diagonal (for
+    :func:`lamarl.sim.neighbours.pair_distances`; float32 products and sum, as torch's, a correct root)."""
     E, N, _ = pos.shape
     for e in range(E):
         for i in range(N):
@@ -30,7 +31,70 @@ def pair_squared(pos, out):
             for j in range(N):
                 dx = px - pos[e, j, 0]
                 dy = py - pos[e, j, 1]
-                out[e, i, j] = dx * dx + dy * dy if j != i else _f32(np.inf)
+                out[e, i, j] = np.sqrt(dx * dx + dy * dy) if j != i else _f32(np.inf)
+
+
+@_jit
+def _after(a, b):
+    """Whether ``a`` ranks after ``b`` ascending, NaN last (torch's sort order)."""
+    return a > b or (a != a and b == b)
+
+
+@_jit
+def _insert_nearest(row, d, ids):
+    """``row``'s least ``K`` entries into ``d`` / ``ids``: an insertion into ``K`` places."""
+    K, m = d.shape[0], 0
+    for j in range(row.shape[0]):
+        v = row[j]
+        if m < K:
+            h = m
+            m += 1
+        elif _after(d[K - 1], v):
+            h = K - 1
+        else:
+            continue
+        while h > 0 and _after(d[h - 1], v):
+            d[h] = d[h - 1]
+            ids[h] = ids[h - 1]
+            h -= 1
+        d[h] = v
+        ids[h] = j
+
+
+@_jit
+def _rank_nearest(row, d, ids, key, slot):
+    """The same by ranks: each entry's rank is the count of entries before it, with no branch to mispredict
+    (1.5x faster than the insertion for rows of 30). A distance's bits, read as an integer, order it as its
+    value (distances are +0 or more), NaN is made the largest, and the slot in the low half breaks ties."""
+    P, K = row.shape[0], d.shape[0]
+    bits = row.view(np.int32)
+    for j in range(P):
+        b = np.int64(bits[j]) if row[j] == row[j] else np.int64(0x7FFFFFFF)
+        key[j] = (b << 32) | j
+    for j in range(P):
+        kj, r = key[j], 0
+        for i in range(P):
+            r += key[i] < kj
+        slot[min(r, K)] = j  # the ranks >= K land on slot K, unread
+    for h in range(K):
+        d[h] = row[slot[h]]
+        ids[h] = slot[h]
+
+
+@_jit
+def nearest_in_rows(pair, out_dist, out_ids):
+    """The ``K`` least entries of each row of ``pair`` ``[E, N, P]`` (distances: +0 or more, inf or NaN),
+    least first, ties by slot, NaN last (a stable ascending sort's first ``K``), into ``out_dist`` /
+    ``out_ids`` ``[E, N, K]``. torch's top-k sorts, and has no tie rule."""
+    E, N, P = pair.shape
+    K = out_dist.shape[2]
+    key, slot = np.empty(P, np.int64), np.empty(K + 1, np.int64)
+    for e in range(E):
+        for n in range(N):
+            if P <= 64:  # ranks cost P^2: short rows only
+                _rank_nearest(pair[e, n], out_dist[e, n], out_ids[e, n], key, slot)
+            else:
+                _insert_nearest(pair[e, n], out_dist[e, n], out_ids[e, n])
 
 
 @_jit
@@ -125,7 +189,7 @@ def within_radius_kernel(pos: torch.Tensor, radius: float, extent: float) -> tup
     E, N, _ = pos.shape
     G = max(1, int(2.0 * extent / (1.001 * radius + 1e-6)))  # the torch version's cells
     ids, sq, offsets = _candidates(pos.detach().contiguous().numpy(), float(extent), G)
-    dist = torch.sqrt_(torch.from_numpy(sq)).numpy()  # torch's square roots, as the torch version's
+    dist = np.sqrt(sq)  # correctly rounded, as the torch version's (lamarl.sim.distance)
     kept = _keep_nearest_first(ids, dist, offsets, float(radius))
     K = max(1, int(kept.max(initial=0)))
     out_ids = torch.empty(E, N, K, dtype=torch.long)

@@ -57,7 +57,7 @@ from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
 from lamarl.jit import kernel
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
-from lamarl.sim.neighbours import pair_distances, use_list, within_radius
+from lamarl.sim.neighbours import nearest_in_rows, pair_distances, use_list, within_radius
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
 from lamarl.tasks.sensing import (
@@ -449,22 +449,26 @@ class AssemblyTask:
         fresh = self.perceive()
         # robot pairs are a function of the positions alone (a list's width changes with them): taken whole
         whole = ("pair_dist", "pair_ids", "pair_reach")
-        merge = [f.name for f in fields(Perception) if f.name not in whole]
         same_slots = self.perception is not None and all(
-            getattr(fresh, name).shape == getattr(self.perception, name).shape for name in merge
-        )
+            getattr(fresh, f.name).shape == getattr(self.perception, f.name).shape
+            for f in fields(Perception)
+            if f.name not in (*whole, "window_distances")
+        )  # cell_window_dist has cell_window_ids' shape
         if env_index is None or not same_slots:  # all envs; also when set_cells changed the cell slots
             self.perception = fresh
             return
         idx = _as_index(env_index, self.n_envs, self.device)
-        merged = {name: getattr(fresh, name) for name in whole}
-        for name in merge:
-            kept = getattr(self.perception, name)
+        merged, new = self.perception.tensors(), fresh.tensors()  # the window distances as computed tensors
+        for name, kept in merged.items():
+            if name in whole:
+                merged[name] = new[name]
+                continue
             if 0 in kept.stride():  # a broadcast view (dense sensing's cell ids): materialise it to write rows
                 kept = kept.contiguous()
-            kept[idx] = getattr(fresh, name)[idx]
+            kept[idx] = new[name][idx]
             merged[name] = kept
-        self.perception = Perception(**merged)
+        window_dist = merged.pop("cell_window_dist")
+        self.perception = Perception(**merged, window_distances=lambda: window_dist)
 
     def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Apply active forces ``action`` [E, N, 2]; returns (obs, reward, terminated, truncated, info)."""
@@ -521,7 +525,7 @@ class AssemblyTask:
         k = min(cfg.n_hn, N - 1, pair.shape[-1])
         if k > 0:
             if pair_ids is None:
-                near_d, near_id = torch.topk(pair, k, dim=-1, largest=False)
+                near_d, near_id = nearest_in_rows(pair, k)
             else:  # the list is sorted already
                 near_d, near_id = pair[..., :k], pair_ids[..., :k].clamp_min(0)
             nmask = near_d < cfg.r_sense
@@ -551,8 +555,12 @@ class AssemblyTask:
                 self.shape_index, cos, sin, self.offset, rule, keys,
             )  # fmt: skip
         target_cell = torch.gather(self.cells, 1, cells.target_id.unsqueeze(-1).expand(E, N, 2))
-        obs_pos = self._cell_positions(cells.obs_ids, cells.obs_mask)
-        free_pos = obs_pos if cfg.obs_layout == "paper" else self._cell_positions(cells.free_ids, cells.free_mask)
+        if cells.obs_xy is not None:  # the compiled sensing wrote them
+            obs_pos, free_pos = cells.obs_xy, cells.free_xy
+        else:
+            obs_pos = self._cell_positions(cells.obs_ids, cells.obs_mask)
+            paper = cfg.obs_layout == "paper"
+            free_pos = obs_pos if paper else self._cell_positions(cells.free_ids, cells.free_mask)
         return Perception(
             neighbor_ids=neighbor_ids,
             neighbor_mask=nmask,
@@ -572,7 +580,7 @@ class AssemblyTask:
             collisions=collisions,
             n_collision_pairs=n_collision_pairs,
             cell_window_ids=cells.window_ids,
-            cell_window_dist=cells.window_dist,
+            window_distances=cells.window_distances,
         )
 
     def _cell_positions(self, ids: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

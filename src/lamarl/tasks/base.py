@@ -9,7 +9,9 @@ to store its state as it likes. :class:`~lamarl.tasks.assembly.AssemblyTask` imp
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from functools import cached_property
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -70,7 +72,20 @@ class Perception:
     # sensing: a window of the shape's lattice; dense: every cell), so a controller summing over the cells
     # a robot senses can sum over these instead of over all C
     cell_window_ids: torch.Tensor  # [E, N, W] long, ascending, -1 for a slot without a cell
-    cell_window_dist: torch.Tensor  # [E, N, W] distance (m) to those cells, inf for a slot without one
+    # computes cell_window_dist: the compiled dense sensing makes its decisions without storing the [E, N, C]
+    # distances (writing them was a third of a step at 1024 envs), and computes them when a controller asks
+    window_distances: Callable[[], torch.Tensor]
+
+    @cached_property
+    def cell_window_dist(self) -> torch.Tensor:
+        """``[E, N, W]`` distance (m) to the ``cell_window_ids`` cells, inf for a slot without one; computed
+        on first read, for the state this perception was made of."""
+        return self.window_distances()
+
+    def tensors(self) -> dict[str, torch.Tensor | None]:
+        """Every field by name, ``cell_window_dist`` (computed) in place of the function that computes it."""
+        out = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "window_distances"}
+        return {**out, "cell_window_dist": self.cell_window_dist}
 
 
 @dataclass(frozen=True)

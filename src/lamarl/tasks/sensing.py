@@ -25,13 +25,16 @@ are numbered row by row, :func:`lamarl.shapes.region_from_mask`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from functools import cached_property
 
 import numpy as np
 import torch
 
 from lamarl.errors import ShapeError
 from lamarl.shapes import Region
+from lamarl.sim.distance import root
 
 # A robot's lattice position is computed in float32 from world coordinates; the window covers every cell
 # whose lattice offset could be within r_sense, with this many cells to spare for that rounding.
@@ -50,7 +53,23 @@ class CellSensing:
     free_ids: torch.Tensor  # [E, N, M] long, unoccupied sensed cells, -1 padded
     free_mask: torch.Tensor  # [E, N, M] bool
     window_ids: torch.Tensor  # [E, N, W] long, the cells tested (all within r_sense among them), -1 padded
-    window_dist: torch.Tensor  # [E, N, W] their distances, inf where padded
+    window_distances: Callable[[], torch.Tensor]  # computes window_dist (the compiled dense path: on demand)
+    obs_xy: torch.Tensor | None = None  # [E, N, M, 2] positions of obs_ids (0 where padded), where computed
+    free_xy: torch.Tensor | None = None  # [E, N, M, 2] positions of free_ids, likewise
+
+    @cached_property
+    def window_dist(self) -> torch.Tensor:
+        """``[E, N, W]`` the tested cells' distances, inf where padded; computed on first read."""
+        return self.window_distances()
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """Every field by name, ``window_dist`` (computed) in place of the function that computes it."""
+        out = {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name not in ("window_distances", "obs_xy", "free_xy")
+        }
+        return {**out, "window_dist": self.window_dist}
 
 
 @dataclass(frozen=True)
@@ -64,10 +83,11 @@ class SensingRule:
 
 
 def distance(px: torch.Tensor, py: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor) -> torch.Tensor:
-    """Euclidean distance from robots to cells, broadcast; one formula for both implementations, so that
-    they agree to the last bit (``torch.cdist`` switches to a matrix-product form on large inputs)."""
+    """Euclidean distance from robots to cells, broadcast; one formula for every implementation, so that
+    they agree to the last bit (``torch.cdist`` switches to a matrix-product form on large inputs), the root
+    correctly rounded (:mod:`lamarl.sim.distance`)."""
     dx, dy = cx - px, cy - py
-    return torch.sqrt(dx * dx + dy * dy)
+    return root(dx * dx + dy * dy)
 
 
 def random_keys(generator: torch.Generator, n_envs: int, n_cells: int, device: torch.device) -> torch.Tensor:
@@ -156,7 +176,7 @@ def sense_dense(
     free = sensed & ~occupied[:, None, :]
     ids = torch.where(cell_valid, torch.arange(C, device=pos.device), -1).unsqueeze(1).expand(E, N, C)  # a view
     picks = _pick(ids, sensed, free, in_region, rule.layout, rule.n_hc, keys)
-    return CellSensing(target_id, in_region, occupied, *picks, ids, d)
+    return CellSensing(target_id, in_region, occupied, *picks, ids, lambda: d)
 
 
 # ---------------------------------------------------------------------------------------------- grid
@@ -330,4 +350,4 @@ def sense_grid(
         target_id = target_id.index_put((fe, fn), torch.gather(bids, 1, bslot.unsqueeze(-1)).squeeze(-1))
     in_region = near_d < (math.sqrt(2.0) / 2.0) * l_cell[:, None]
     picks = _pick(ids, sensed, free, in_region, rule.layout, rule.n_hc, keys)
-    return CellSensing(target_id, in_region, occupied, *picks, ids, d)
+    return CellSensing(target_id, in_region, occupied, *picks, ids, lambda: d)

@@ -2,11 +2,13 @@
 :func:`~lamarl.tasks.sensing.sense_grid`'s results, bit for bit, in a pass or three per robot instead of some
 forty tensor passes over ``[E, N, C]`` (dense) or ``[E, N, W]`` (the grid's window).
 
-The loops leave square roots to torch: one kernel writes squared distances, ``torch.sqrt_`` turns them into
-distances, so that they are the very numbers the torch paths compute (torch's float32 square root is not
-always correctly rounded, numba's is: they differ in the last bit for about 1 value in 200), and the next
-kernel makes every decision from them: nearest cell, inside, occupancy, and the listed cells of
-both layouts. Thresholds are compared in float32, as torch compares a float32 tensor with a Python number.
+Distances are correctly rounded float32 roots of ``dx^2 + dy^2``, as :func:`lamarl.tasks.sensing.distance`
+takes them, so that the kernels and the torch paths compare the very same numbers with every threshold.
+The dense kernel does not even store them: it recomputes each robot's squared distances in each of its
+two passes (storing ``[E, N, C]`` floats cost more than the arithmetic: a third of a step at 1024 envs, most
+of it the first touch of fresh memory) and compares them with squared thresholds that are exactly
+equivalent (:func:`squared_threshold`); the distances themselves are computed when a controller reads
+them. Thresholds are compared in float32, as torch compares a float32 tensor with a Python number.
 ``tests/test_sensing.py`` checks the equality on random rollouts of both layouts.
 
 numba compiles the kernels on first use (a few seconds; cached on disk after that). The task imports this
@@ -27,19 +29,130 @@ from lamarl.tasks.sensing import CellLattice, CellSensing, SensingRule, window_c
 _f32 = np.float32
 
 
+def squared_threshold(r: float) -> np.float32:
+    """The float32 ``t`` for which ``sqrt(x) < r`` exactly when ``x < t``, for every float32 ``x`` (``r`` taken
+    in float32, the root correctly rounded): the least ``x`` whose root reaches ``r``. It exists because a
+    correctly rounded root never decreases; it lies within an ulp or two of ``r * r``."""
+    r = _f32(r)
+    if not r > 0:  # 0, negative or NaN: no root is below it
+        return _f32(0.0)
+    down, up = _f32(0.0), _f32(np.inf)
+    t = r * r
+    while t > 0 and np.sqrt(np.nextafter(t, down)) >= r:
+        t = np.nextafter(t, down)
+    while np.sqrt(t) < r:
+        t = np.nextafter(t, up)
+    return t
+
+
 @_jit
-def _squared_distances(pos, cells, valid, out):
+def _distances(pos, cells, valid, out):
+    """Every robot's correctly rounded distance to every cell, inf for a padded slot (``sense_dense``'s)."""
     E, N, C = out.shape
     for e in range(E):
         for n in range(N):
             px, py = pos[e, n, 0], pos[e, n, 1]
             for c in range(C):
-                if valid[e, c]:
-                    dx = cells[e, c, 0] - px
-                    dy = cells[e, c, 1] - py
-                    out[e, n, c] = dx * dx + dy * dy
-                else:
-                    out[e, n, c] = _f32(np.inf)
+                dx = cells[e, c, 0] - px
+                dy = cells[e, c, 1] - py
+                out[e, n, c] = np.sqrt(dx * dx + dy * dy) if valid[e, c] else _f32(np.inf)
+
+
+@_jit
+def _squared_row(x, y, ok, px, py, out):
+    """One robot's squared distances to an env's cells (``x``, ``y`` contiguous), inf for a padded slot;
+    returns whether one is NaN."""
+    nan = False
+    for c in range(out.shape[0]):
+        dx = x[c] - px
+        dy = y[c] - py
+        v = dx * dx + dy * dy if ok[c] else _f32(np.inf)
+        out[c] = v
+        nan |= v != v
+    return nan
+
+
+@_jit
+def _nearest(d2, nan):
+    """The cell torch's ``min`` picks from the rounded roots of the squares ``d2``, and its root: the first
+    NaN if there is one, else the first cell whose root equals the least root (a cell before the least
+    square may round to the same root)."""
+    C = d2.shape[0]
+    if nan:
+        for c in range(C):
+            if d2[c] != d2[c]:
+                return c, d2[c]
+    if C == 0:
+        return 0, _f32(np.inf)
+    # squares are +0 or more, so their bits read as integers order them as their values do; with the cell
+    # in the low half, one vectorised integer minimum gives the least square and its first cell
+    bits = d2.view(np.int32)
+    least = np.int64(bits[0]) << 32
+    for c in range(C):
+        least = min(least, (np.int64(bits[c]) << 32) | c)
+    first = least & 0xFFFFFFFF
+    root = np.sqrt(d2[first])
+    near = d2[first] * _f32(1.0 + 2.0**-20)  # an equal root needs a square this close
+    close = False
+    for c in range(first):
+        close |= d2[c] <= near
+    if close:  # rare: an earlier square within a few ulps
+        for c in range(first):
+            if d2[c] <= near and np.sqrt(d2[c]) == root:
+                return c, root
+    return first, root
+
+
+@_jit
+def _decide(
+    pos, cells, valid, l_cell, t_avoid, t_sense, c_inside, official, keys, target, inside, occupied, obs_ids, free_ids,
+    obs_xy, free_xy,
+):  # fmt: skip
+    """Every decision of dense sensing from squared distances, never stored for more than a robot: a distance
+    below a threshold is a square below :func:`squared_threshold`. The first pass finds each robot's nearest
+    cell, marks occupancy and lists the cells it senses; the second keeps the unoccupied ones. The lists are
+    built without branches (every cell is written, the count moves when it qualifies)."""
+    E, N, C = pos.shape[0], pos.shape[1], cells.shape[1]
+    listed = np.empty(C + 1, np.int64)
+    free = np.empty(C + 1, np.int64)
+    score = np.empty(C, np.int64)
+    sensed = np.empty((N, C + 1), np.int32)
+    n_sensed = np.empty(N, np.int64)
+    x, y, d2 = np.empty(C, _f32), np.empty(C, _f32), np.empty(C, _f32)
+    for e in range(E):
+        x[:] = cells[e, :, 0]
+        y[:] = cells[e, :, 1]
+        ok = valid[e]
+        occ = occupied[e]
+        occ[:] = False
+        limit = c_inside * l_cell[e]
+        for n in range(N):
+            nan = _squared_row(x, y, ok, pos[e, n, 0], pos[e, n, 1], d2)
+            target[e, n], root = _nearest(d2, nan)
+            inside[e, n] = root < limit
+            for c in range(C):  # apart from the list below, so that it is vectorised
+                occ[c] |= d2[c] < t_avoid
+            row, k = sensed[n], 0
+            for c in range(C):
+                row[k] = c
+                k += d2[c] < t_sense
+            n_sensed[n] = k
+        for n in range(N):
+            outside = (
+                official and not inside[e, n]
+            )  # outside the shape the authors' observation lists occupied cells too
+            row, n_listed, n_free = sensed[n], 0, 0
+            for j in range(n_sensed[n]):
+                c = row[j]
+                unoccupied = not occ[c]
+                free[n_free] = c
+                n_free += unoccupied
+                listed[n_listed] = c
+                n_listed += unoccupied or outside
+            _list_cells(
+                listed, n_listed, free, n_free, official, keys, cells, e, score,
+                obs_ids[e, n], free_ids[e, n], obs_xy[e, n], free_xy[e, n],
+            )  # fmt: skip
 
 
 @_jit
@@ -57,51 +170,27 @@ def _evenly_spaced(sel, k, out):
 
 
 @_jit
-def _decide(d, l_cell, r_avoid, r_sense, c_inside, official, keys, target, inside, occupied, obs_ids, free_ids):
-    E, N, C = d.shape
-    listed = np.empty(C, np.int64)
-    free = np.empty(C, np.int64)
-    score = np.empty(C, np.int64)
-    for e in range(E):
-        occupied[e, :] = False
-        limit = c_inside * l_cell[e]
-        for n in range(N):
-            best, best_c = _f32(np.inf), 0
-            for c in range(C):
-                v = d[e, n, c]
-                if v < r_avoid:
-                    occupied[e, c] = True
-                if v < best or (v != v and best == best):  # the first minimum, or the first NaN, as torch's
-                    best, best_c = v, c
-            target[e, n] = best_c
-            inside[e, n] = best < limit
-        for n in range(N):
-            n_listed = n_free = 0
-            outside = official and not inside[e, n]
-            for c in range(C):
-                if d[e, n, c] < r_sense:
-                    if not occupied[e, c]:
-                        free[n_free] = c
-                        n_free += 1
-                        listed[n_listed] = c
-                        n_listed += 1
-                    elif outside:  # outside the shape the authors' observation lists occupied cells too
-                        listed[n_listed] = c
-                        n_listed += 1
-            _list_cells(listed, n_listed, free, n_free, official, keys, e, score, obs_ids[e, n], free_ids[e, n])
-
-
-@_jit
-def _list_cells(listed, n_listed, free, n_free, official, keys, e, score, obs_row, free_row):
+def _list_cells(listed, n_listed, free, n_free, official, keys, cells, e, score, obs_row, free_row, obs_xy, free_xy):
     """A robot's listed cells from its candidates (ascending cell ids): the authors' evenly spaced pick of
-    ``listed`` and ``free``, or the paper's m free cells of highest random score, highest first."""
+    ``listed`` and ``free``, or the paper's m free cells of highest random score, highest first; and their
+    positions (0 where padded), which the task would otherwise gather."""
     if official:
         _evenly_spaced(listed, n_listed, obs_row)
         _evenly_spaced(free, n_free, free_row)
-        return
-    _by_key_descending(free, n_free, keys, e, score)
-    for j in range(obs_row.shape[0]):
-        obs_row[j] = free[score[j]] if j < n_free else -1
+        _positions(cells, e, free_row, free_xy)
+    else:
+        _by_key_descending(free, n_free, keys, e, score)
+        for j in range(obs_row.shape[0]):
+            obs_row[j] = free[score[j]] if j < n_free else -1
+    _positions(cells, e, obs_row, obs_xy)
+
+
+@_jit
+def _positions(cells, e, ids, out):
+    for j in range(ids.shape[0]):
+        c = ids[j]
+        out[j, 0] = cells[e, c, 0] if c >= 0 else _f32(0.0)
+        out[j, 1] = cells[e, c, 1] if c >= 0 else _f32(0.0)
 
 
 @_jit
@@ -168,37 +257,46 @@ def sense_kernel(
     rule: SensingRule,
     keys: torch.Tensor | None = None,
 ) -> CellSensing:
-    """:func:`~lamarl.tasks.sensing.sense_dense` on CPU tensors, same arguments, same result."""
+    """:func:`~lamarl.tasks.sensing.sense_dense` on CPU tensors, same arguments, same result. The distances
+    (``window_dist``) are computed only when read, from copies of the positions and cells."""
     E, N, _ = pos.shape
     C, m = cells.shape[1], rule.n_hc
     _check(pos, cells, l_cell, rule, keys)
     as_np = lambda t: t.detach().contiguous().numpy()
-    valid = as_np(cell_valid)
-    d = torch.empty(E, N, C, dtype=torch.float32)
-    _squared_distances(as_np(pos), as_np(cells), valid, d.numpy())
-    torch.sqrt_(d)
+    pos_np, cells_np, valid = as_np(pos), as_np(cells), as_np(cell_valid)
     target = torch.empty(E, N, dtype=torch.long)
     inside = torch.empty(E, N, dtype=torch.bool)
     occupied = torch.empty(E, C, dtype=torch.bool)
     obs_ids = torch.empty(E, N, m, dtype=torch.long)
     official = rule.layout == "official"
     free_ids = torch.empty(E, N, m, dtype=torch.long) if official else obs_ids
-    f32 = np.float32
+    obs_xy = torch.empty(E, N, m, 2, dtype=torch.float32)
+    free_xy = torch.empty(E, N, m, 2, dtype=torch.float32) if official else obs_xy
     _decide(
-        d.numpy(), as_np(l_cell), f32(rule.r_avoid), f32(rule.r_sense), f32(math.sqrt(2.0) / 2.0), official,
-        _keys(keys),
-        target.numpy(), inside.numpy(), occupied.numpy(), obs_ids.numpy(), free_ids.numpy(),
+        pos_np, cells_np, valid, as_np(l_cell), squared_threshold(rule.r_avoid), squared_threshold(rule.r_sense),
+        _f32(math.sqrt(2.0) / 2.0), official, _keys(keys),
+        target.numpy(), inside.numpy(), occupied.numpy(), obs_ids.numpy(), free_ids.numpy(), obs_xy.numpy(),
+        free_xy.numpy(),
     )  # fmt: skip
     ids = torch.where(cell_valid, torch.arange(C), -1).unsqueeze(1).expand(E, N, C)  # a view, as sense_dense's
     obs_mask = obs_ids >= 0
     free_mask = free_ids >= 0 if official else obs_mask
-    return CellSensing(target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, d)
+    snapshot = (pos_np.copy(), cells_np.copy(), valid.copy())  # the caller may change its tensors in place
+
+    def window_distances() -> torch.Tensor:
+        d = torch.empty(E, N, C, dtype=torch.float32)
+        _distances(*snapshot, d.numpy())
+        return d
+
+    return CellSensing(
+        target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, window_distances, obs_xy, free_xy
+    )
 
 
 # ---------------------------------------------------------------------------------------------- grid
 @_jit
-def _window_squared(pos, centre, shape_index, lut, offsets, grid_world, ids, out):
-    """Each robot's window: the cell id of every slot (-1 off the shape) and its squared distance (inf)."""
+def _window_distances(pos, centre, shape_index, lut, offsets, grid_world, ids, out):
+    """Each robot's window: the cell id of every slot (-1 off the shape) and its distance (inf)."""
     E, N, W = out.shape
     for e in range(E):
         s = shape_index[e]
@@ -211,7 +309,7 @@ def _window_squared(pos, centre, shape_index, lut, offsets, grid_world, ids, out
                 if c >= 0:
                     dx = grid_world[e, flat, 0] - px
                     dy = grid_world[e, flat, 1] - py
-                    out[e, n, w] = dx * dx + dy * dy
+                    out[e, n, w] = np.sqrt(dx * dx + dy * dy)
                 else:
                     out[e, n, w] = _f32(np.inf)
 
@@ -236,8 +334,8 @@ def _window_nearest(d, ids, r_sense, near_d, target, far):
 
 
 @_jit
-def _boundary_squared(far, pos, cells, shape_index, boundary_ids, out):
-    """Squared distances of the far robots, in (e, n) order, to their shape's boundary cells (inf padded)."""
+def _boundary_distances(far, pos, cells, shape_index, boundary_ids, out):
+    """Distances of the far robots, in (e, n) order, to their shape's boundary cells (inf padded)."""
     E, N = far.shape
     row = 0
     for e in range(E):
@@ -250,7 +348,7 @@ def _boundary_squared(far, pos, cells, shape_index, boundary_ids, out):
                     if c >= 0:
                         dx = cells[e, c, 0] - px
                         dy = cells[e, c, 1] - py
-                        out[row, b] = dx * dx + dy * dy
+                        out[row, b] = np.sqrt(dx * dx + dy * dy)
                     else:
                         out[row, b] = _f32(np.inf)
                 row += 1
@@ -258,8 +356,9 @@ def _boundary_squared(far, pos, cells, shape_index, boundary_ids, out):
 
 @_jit
 def _window_decide(
-    d, ids, centre, offsets, occupy_slots, shape_index, cell_flat, cell_valid, boundary_ids, l_cell, r_avoid,
+    d, ids, centre, offsets, occupy_slots, shape_index, cells, cell_flat, cell_valid, boundary_ids, l_cell, r_avoid,
     r_sense, c_inside, official, keys, near_d, target, far, far_d, occ_grid, inside, occupied, obs_ids, free_ids,
+    obs_xy, free_xy,
 ):  # fmt: skip
     """Boundary nearest cells for the far robots, inside, occupancy (scattered from each robot's occupancy
     slots onto the env's lattice ``occ_grid``) and the listed cells, from the window distances ``d``."""
@@ -301,7 +400,10 @@ def _window_decide(
                     elif outside:
                         listed[n_listed] = c
                         n_listed += 1
-            _list_cells(listed, n_listed, free, n_free, official, keys, e, score, obs_ids[e, n], free_ids[e, n])
+            _list_cells(
+                listed, n_listed, free, n_free, official, keys, cells, e, score,
+                obs_ids[e, n], free_ids[e, n], obs_xy[e, n], free_xy[e, n],
+            )  # fmt: skip
 
 
 def sense_grid_kernel(
@@ -330,30 +432,32 @@ def sense_grid_kernel(
     d = torch.empty(E, N, W, dtype=torch.float32)
     shape_np, centre_np, offsets_np = as_np(shape_index), as_np(centre), as_np(lattice.offsets)
     pos_np, cells_np, boundary_np = as_np(pos), as_np(cells), as_np(lattice.boundary_ids)
-    _window_squared(
+    _window_distances(
         pos_np, centre_np, shape_np, as_np(lattice.lut), offsets_np, as_np(grid_world), ids.numpy(), d.numpy()
     )
-    torch.sqrt_(d)
     near_d = torch.empty(E, N, dtype=torch.float32)
     target = torch.empty(E, N, dtype=torch.long)
     far = torch.empty(E, N, dtype=torch.bool)
     f32 = np.float32
     n_far = _window_nearest(d.numpy(), ids.numpy(), f32(rule.r_sense), near_d.numpy(), target.numpy(), far.numpy())
     far_d = torch.empty(n_far, boundary_np.shape[1], dtype=torch.float32)
-    _boundary_squared(far.numpy(), pos_np, cells_np, shape_np, boundary_np, far_d.numpy())
-    torch.sqrt_(far_d)
+    _boundary_distances(far.numpy(), pos_np, cells_np, shape_np, boundary_np, far_d.numpy())
     inside = torch.empty(E, N, dtype=torch.bool)
     occupied = torch.empty(E, C, dtype=torch.bool)
     obs_ids = torch.empty(E, N, m, dtype=torch.long)
     official = rule.layout == "official"
     free_ids = torch.empty(E, N, m, dtype=torch.long) if official else obs_ids
+    obs_xy = torch.empty(E, N, m, 2, dtype=torch.float32)
+    free_xy = torch.empty(E, N, m, 2, dtype=torch.float32) if official else obs_xy
     _window_decide(
-        d.numpy(), ids.numpy(), centre_np, offsets_np, as_np(lattice.occupy_slots), shape_np,
+        d.numpy(), ids.numpy(), centre_np, offsets_np, as_np(lattice.occupy_slots), shape_np, cells_np,
         as_np(lattice.cell_flat), as_np(cell_valid), boundary_np, as_np(l_cell), f32(rule.r_avoid),
         f32(rule.r_sense), f32(math.sqrt(2.0) / 2.0), official, _keys(keys), near_d.numpy(), target.numpy(),
         far.numpy(), far_d.numpy(), np.zeros(grid_world.shape[1], np.bool_), inside.numpy(), occupied.numpy(),
-        obs_ids.numpy(), free_ids.numpy(),
+        obs_ids.numpy(), free_ids.numpy(), obs_xy.numpy(), free_xy.numpy(),
     )  # fmt: skip
     obs_mask = obs_ids >= 0
     free_mask = free_ids >= 0 if official else obs_mask
-    return CellSensing(target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, d)
+    return CellSensing(
+        target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, lambda: d, obs_xy, free_xy
+    )
