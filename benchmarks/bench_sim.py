@@ -11,7 +11,7 @@ Measures robot-steps per second (n_envs * n_robots * steps / wall time) for
   against dense cell sensing and against the robot-robot pair matrix (:mod:`lamarl.sim.neighbours`).
 
 Actions are uniform random in [-1, 1]^2, drawn inside the timed loop (cheap next to the step). Each
-number is the median over several repeats after one warm-up step; one torch thread. Combinations whose
+number is the median over several repeats after five warm-up steps; one torch thread. Combinations whose
 estimated peak memory exceeds ``--max-gb`` (default 4) are skipped and marked in the table. Every swarm
 runs on shapes of the default density (area ~ N r_avoid^2, cells of 0.056 m): a larger swarm has
 proportionally more cells, which is what a 1000-robot assembly costs.
@@ -60,13 +60,18 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def time_steps(step: Callable[[], None], device: torch.device, repeats: int, target_s: float, max_steps: int):
-    """Median seconds per step: one warm-up step, then ``repeats`` runs of k steps (k sized to ~target_s)."""
-    _sync(device)
-    t0 = time.perf_counter()
-    step()
-    _sync(device)
-    warm = time.perf_counter() - t0
+def time_steps(
+    step: Callable[[], None], device: torch.device, repeats: int, target_s: float, max_steps: int, warm_steps: int = 5
+):
+    """Median seconds per step: ``warm_steps`` warm-up steps, then ``repeats`` runs of k steps (k sized to
+    ~target_s). The first steps of a large batch are up to 2x slower while the allocator settles (fresh
+    memory pays page faults): one warm-up step measured them, not the steady state."""
+    for _ in range(max(1, warm_steps)):
+        _sync(device)
+        t0 = time.perf_counter()
+        step()
+        _sync(device)
+        warm = time.perf_counter() - t0
     k = int(max(1, min(max_steps, round(target_s / max(warm, 1e-7)))))
     per_step = []
     for _ in range(repeats):

@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from conftest import TINY
@@ -27,6 +28,7 @@ from lamarl.learn.experts import collect_experts, expert_spec
 from lamarl.learn.policy_file import load_policy
 from lamarl.learn.train import TrainConfig, Trainer
 from lamarl.methods import make_controller
+from lamarl.sim.distance import root
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 HAS_CUDA = torch.cuda.is_available()
@@ -72,6 +74,14 @@ def test_the_task_keeps_every_tensor_on_its_device(device, layout, sensing):
     found = tensors_of(obs, info, *out, task.perception, task.pos, task.vel, task.cells, task.cell_valid)
     assert len(found) > 10 and {t.device.type for t in found} == {device}
     assert torch.isfinite(out[0]).all() and out[0].shape == (3, 30, task.config.obs_dim)
+
+
+def test_distances_are_correctly_rounded_on_the_device(device):
+    """lamarl.sim.distance.root is IEEE's correctly rounded root (numpy's) on every device: on CUDA that is
+    torch's own float32 sqrt, which the task then takes as it is."""
+    x = torch.rand(200_000, generator=torch.Generator().manual_seed(0)) * 4.0
+    got = root(x.to(device)).cpu()
+    assert torch.equal(got, torch.from_numpy(np.sqrt(x.numpy())))
 
 
 @pytest.mark.parametrize("sensing", ["grid", "dense"])

@@ -224,6 +224,7 @@ def test_the_nearest_partners_are_a_stable_sorts_first_ties_by_id_nan_last(n):
     pair[1, 2, :] = math.nan
     pair[2, 0, :] = math.inf
     pair[3] = pair[3].round(decimals=1)  # many ties
+    pair[1, 0, :4] = torch.tensor([0.0, -0.0, -1.0, -2.0])  # -0 ties +0; negatives order as values
     want_d, want_i = torch.sort(pair, dim=-1, stable=True)
     for k in (1, 6, n - 1):
         d, i = torch.empty(4, n, k), torch.empty(4, n, k, dtype=torch.long)
@@ -232,3 +233,9 @@ def test_the_nearest_partners_are_a_stable_sorts_first_ties_by_id_nan_last(n):
         assert torch.equal(d.nan_to_num(-1.0), want_d[..., :k].nan_to_num(-1.0)), k
         got_d, got_i = nearest_in_rows(pair, k)
         assert torch.equal(got_i, i) and torch.equal(got_d.nan_to_num(-1.0), d.nan_to_num(-1.0))
+
+
+def test_the_nearest_partners_kernel_refuses_more_than_a_row_holds():
+    pair = pair_distances(torch.rand(1, 3, 2))
+    with pytest.raises(ValueError, match="K <= P"):
+        nearest_kernel(pair.numpy(), torch.empty(1, 3, 6).numpy(), torch.empty(1, 3, 6, dtype=torch.long).numpy())

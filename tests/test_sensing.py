@@ -243,3 +243,34 @@ def test_the_kernel_computes_its_distances_when_read_for_the_state_it_sensed():
     assert "cell_window_dist" not in p.__dict__  # not computed yet
     task.pos.add_(0.25)  # the caller moves the robots in place afterwards
     assert torch.equal(p.cell_window_dist, want)
+
+
+@pytest.mark.parametrize("sensing", ["kernel", "dense", "grid", "grid-kernel"])
+def test_a_task_pickles_and_deep_copies_with_its_own_distances(sensing):
+    """The perception's distances are computed when read: by an object, not a closure, so that a task
+    pickles, and a deep copy's partial reset leaves the original's distances alone."""
+    import copy
+    import pickle
+
+    task = AssemblyTask(AssemblyConfig(shapes=("R", "T"), obs_layout="official", max_steps=None), 2, sensing=sensing)
+    task.reset(seed=0)
+    before = task.perception.cell_window_dist.clone()
+    clone = copy.deepcopy(task)
+    clone.reset(seed=1, env_index=[0])
+    assert torch.equal(task.perception.cell_window_dist, before)
+    again = pickle.loads(pickle.dumps(task))
+    assert torch.equal(again.perception.cell_window_dist, before)
+    task.reset(seed=2, env_index=[1])  # a partial reset merges the rows (the kernel's: still to be computed)
+    assert torch.equal(task.perception.cell_window_dist, task.perceive().cell_window_dist)
+
+
+def test_the_kernels_refuse_shapes_they_would_read_past():
+    rule = SensingRule(r_avoid=0.05, r_sense=0.5, layout="official", n_hc=2)
+    pos, cells = torch.zeros(2, 1, 2), torch.tensor([[[0.1, 0.0], [0.3, 0.0]]])  # one env of cells for two
+    with pytest.raises(ValueError, match=r"cells \[E, C, 2\]"):
+        sense_kernel(pos, cells, torch.ones(1, 2, dtype=torch.bool), torch.tensor([0.1]), rule)
+    with pytest.raises(ValueError, match="0 slots"):
+        sense_kernel(pos[:1], cells[:, :0], torch.ones(1, 0, dtype=torch.bool), torch.tensor([0.1]), rule)
+    task = AssemblyTask(AssemblyConfig(shapes=("R",)), 1)
+    with pytest.raises(ConfigError, match="C >= 1"):
+        task.set_cells(torch.zeros(1, 0, 2), l_cell=0.1)

@@ -1,7 +1,7 @@
 """Compiled CPU loops (numba) for the few places where eager torch makes dozens of passes over small
 tensors: the physics step (:mod:`lamarl.sim.physics_kernel`), cell sensing
 (:mod:`lamarl.tasks.sensing_kernel`), the observation (:mod:`lamarl.tasks.observation_kernel`), neighbour
-lists and the pair matrix (:mod:`lamarl.sim.neighbours_kernel`) and Mean-shift's exploration sums
+lists, the pair matrix and its nearest partners (:mod:`lamarl.sim.neighbours_kernel`) and Mean-shift's exploration sums
 (:mod:`lamarl.controllers.meanshift_kernel`). Callers reach a kernel through :func:`kernel`, which gives
 None where numba does not import, so that their torch code serves.
 """

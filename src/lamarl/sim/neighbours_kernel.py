@@ -62,14 +62,19 @@ def _insert_nearest(row, d, ids):
 
 
 @_jit
-def _rank_nearest(row, d, ids, key, slot):
+def _rank_nearest(row, d, ids, key, slot, scratch):
     """The same by ranks: each entry's rank is the count of entries before it, with no branch to mispredict
-    (1.5x faster than the insertion for rows of 30). A distance's bits, read as an integer, order it as its
-    value (distances are +0 or more), NaN is made the largest, and the slot in the low half breaks ties."""
+    (1.5x faster than the insertion for rows of 30). A float's bits, read as an integer, order it as its
+    value once -0 is made +0 and a negative's magnitude bits are flipped; NaN is made the largest, and the
+    slot in the low half breaks ties."""
     P, K = row.shape[0], d.shape[0]
-    bits = row.view(np.int32)
+    bits = scratch.view(np.int32)
     for j in range(P):
-        b = np.int64(bits[j]) if row[j] == row[j] else np.int64(0x7FFFFFFF)
+        v = row[j]
+        scratch[0] = v + _f32(0.0)  # -0 + 0 is +0
+        b = np.int64(bits[0]) if v == v else np.int64(0x7FFFFFFF)
+        if b < 0:
+            b ^= 0x7FFFFFFF
         key[j] = (b << 32) | j
     for j in range(P):
         kj, r = key[j], 0
@@ -83,16 +88,18 @@ def _rank_nearest(row, d, ids, key, slot):
 
 @_jit
 def nearest_in_rows(pair, out_dist, out_ids):
-    """The ``K`` least entries of each row of ``pair`` ``[E, N, P]`` (distances: +0 or more, inf or NaN),
-    least first, ties by slot, NaN last (a stable ascending sort's first ``K``), into ``out_dist`` /
+    """The ``K <= P`` least entries of each row of ``pair`` ``[E, N, P]``, least first, ties (-0 and +0 too)
+    by slot, NaN last (a stable ascending sort's first ``K``), into ``out_dist`` /
     ``out_ids`` ``[E, N, K]``. torch's top-k sorts, and has no tie rule."""
     E, N, P = pair.shape
     K = out_dist.shape[2]
-    key, slot = np.empty(P, np.int64), np.empty(K + 1, np.int64)
+    if K > P or out_ids.shape != out_dist.shape or out_dist.shape[:2] != (E, N):
+        raise ValueError("nearest_in_rows: the outputs must be [E, N, K] with K <= P")
+    key, slot, scratch = np.empty(P, np.int64), np.empty(K + 1, np.int64), np.empty(1, _f32)
     for e in range(E):
         for n in range(N):
             if P <= 64:  # ranks cost P^2: short rows only
-                _rank_nearest(pair[e, n], out_dist[e, n], out_ids[e, n], key, slot)
+                _rank_nearest(pair[e, n], out_dist[e, n], out_ids[e, n], key, slot, scratch)
             else:
                 _insert_nearest(pair[e, n], out_dist[e, n], out_ids[e, n])
 

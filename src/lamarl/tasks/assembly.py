@@ -64,6 +64,7 @@ from lamarl.tasks.sensing import (
     CellLattice,
     CellSensing,
     SensingRule,
+    merge_window_distances,
     random_keys,
     sense_dense,
     sense_grid,
@@ -382,8 +383,8 @@ class AssemblyTask:
         or one per env), and perceive them. They need not be a lattice: the task senses cells densely from
         now on, the configured shapes too once a reset places them again."""
         cells = torch.as_tensor(cells, dtype=torch.float32, device=self.device)
-        if cells.ndim != 3 or cells.shape[0] != self.n_envs or cells.shape[2] != 2:
-            raise ConfigError(f"cells must be [n_envs={self.n_envs}, C, 2], got {tuple(cells.shape)}")
+        if cells.ndim != 3 or cells.shape[0] != self.n_envs or cells.shape[2] != 2 or cells.shape[1] == 0:
+            raise ConfigError(f"cells must be [n_envs={self.n_envs}, C >= 1, 2], got {tuple(cells.shape)}")
         valid = torch.ones(cells.shape[:2], dtype=torch.bool) if cell_valid is None else torch.as_tensor(cell_valid)
         if tuple(valid.shape) != tuple(cells.shape[:2]):
             raise ConfigError(f"cell_valid must be {tuple(cells.shape[:2])}, got {tuple(valid.shape)}")
@@ -458,17 +459,20 @@ class AssemblyTask:
             self.perception = fresh
             return
         idx = _as_index(env_index, self.n_envs, self.device)
-        merged, new = self.perception.tensors(), fresh.tensors()  # the window distances as computed tensors
-        for name, kept in merged.items():
+        merged = {}
+        for f in fields(Perception):
+            name = f.name
+            kept, new = getattr(self.perception, name), getattr(fresh, name)
             if name in whole:
-                merged[name] = new[name]
-                continue
-            if 0 in kept.stride():  # a broadcast view (dense sensing's cell ids): materialise it to write rows
-                kept = kept.contiguous()
-            kept[idx] = new[name][idx]
-            merged[name] = kept
-        window_dist = merged.pop("cell_window_dist")
-        self.perception = Perception(**merged, window_distances=lambda: window_dist)
+                merged[name] = new
+            elif name == "window_distances":  # computed when read, where they were not yet
+                merged[name] = merge_window_distances(kept, new, idx)
+            else:
+                if 0 in kept.stride():  # a broadcast view (dense sensing's cell ids): materialise it to write rows
+                    kept = kept.contiguous()
+                kept[idx] = new[idx]
+                merged[name] = kept
+        self.perception = Perception(**merged)
 
     def step(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Apply active forces ``action`` [E, N, 2]; returns (obs, reward, terminated, truncated, info)."""

@@ -41,6 +41,32 @@ from lamarl.sim.distance import root
 _SLACK = 0.01
 
 
+class Computed:
+    """The window distances of a path that computed them anyway: a callable that returns them. A class, not
+    a closure, so that a task holding it pickles and deep-copies with its own copy of them."""
+
+    def __init__(self, distances: torch.Tensor) -> None:
+        self.distances = distances
+
+    def __call__(self) -> torch.Tensor:
+        return self.distances
+
+    def merged(self, fresh: Callable[[], torch.Tensor], idx: torch.Tensor) -> Computed:
+        """These distances with the rows ``idx`` (envs) taken from ``fresh``'s (a partial reset)."""
+        self.distances[idx] = fresh()[idx]
+        return Computed(self.distances)
+
+
+def merge_window_distances(kept, fresh, idx: torch.Tensor):
+    """The window distances of a perception whose envs ``idx`` were perceived again: ``kept``'s rows with
+    those of ``fresh``; without computing them where both are still to be computed alike."""
+    if type(kept) is type(fresh) and hasattr(kept, "merged"):
+        return kept.merged(fresh, idx)
+    distances = kept().clone()
+    distances[idx] = fresh()[idx]
+    return Computed(distances)
+
+
 @dataclass(frozen=True)
 class CellSensing:
     """Per robot: nearest cell, inside or not, the listed cells; per env: occupancy. ``M = n_hc``."""
@@ -53,7 +79,7 @@ class CellSensing:
     free_ids: torch.Tensor  # [E, N, M] long, unoccupied sensed cells, -1 padded
     free_mask: torch.Tensor  # [E, N, M] bool
     window_ids: torch.Tensor  # [E, N, W] long, the cells tested (all within r_sense among them), -1 padded
-    window_distances: Callable[[], torch.Tensor]  # computes window_dist (the compiled dense path: on demand)
+    window_distances: Callable[[], torch.Tensor]  # gives window_dist (the compiled dense path computes it then)
     obs_xy: torch.Tensor | None = None  # [E, N, M, 2] positions of obs_ids (0 where padded), where computed
     free_xy: torch.Tensor | None = None  # [E, N, M, 2] positions of free_ids, likewise
 
@@ -176,7 +202,7 @@ def sense_dense(
     free = sensed & ~occupied[:, None, :]
     ids = torch.where(cell_valid, torch.arange(C, device=pos.device), -1).unsqueeze(1).expand(E, N, C)  # a view
     picks = _pick(ids, sensed, free, in_region, rule.layout, rule.n_hc, keys)
-    return CellSensing(target_id, in_region, occupied, *picks, ids, lambda: d)
+    return CellSensing(target_id, in_region, occupied, *picks, ids, Computed(d))
 
 
 # ---------------------------------------------------------------------------------------------- grid
@@ -350,4 +376,4 @@ def sense_grid(
         target_id = target_id.index_put((fe, fn), torch.gather(bids, 1, bslot.unsqueeze(-1)).squeeze(-1))
     in_region = near_d < (math.sqrt(2.0) / 2.0) * l_cell[:, None]
     picks = _pick(ids, sensed, free, in_region, rule.layout, rule.n_hc, keys)
-    return CellSensing(target_id, in_region, occupied, *picks, ids, lambda: d)
+    return CellSensing(target_id, in_region, occupied, *picks, ids, Computed(d))

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from lamarl.jit import jit as _jit
-from lamarl.tasks.sensing import CellLattice, CellSensing, SensingRule, window_centres
+from lamarl.tasks.sensing import CellLattice, CellSensing, Computed, SensingRule, window_centres
 
 _f32 = np.float32
 
@@ -37,7 +37,8 @@ def squared_threshold(r: float) -> np.float32:
     if not r > 0:  # 0, negative or NaN: no root is below it
         return _f32(0.0)
     down, up = _f32(0.0), _f32(np.inf)
-    t = r * r
+    with np.errstate(over="ignore"):  # r past sqrt(float32 max): r * r is inf, and so is the threshold
+        t = r * r
     while t > 0 and np.sqrt(np.nextafter(t, down)) >= r:
         t = np.nextafter(t, down)
     while np.sqrt(t) < r:
@@ -234,11 +235,20 @@ def _by_key_descending(cells, n, keys, e, order):
         order[j + 1] = x
 
 
-def _check(pos, cells, l_cell, rule: SensingRule, keys) -> None:
-    """The kernels index without bounds checks: refuse what would make them read out of bounds."""
+def _check(pos, cells, cell_valid, l_cell, rule: SensingRule, keys) -> None:
+    """The kernels index without bounds checks: refuse what would make them read out of bounds (torch's
+    paths broadcast, the kernels do not)."""
     E, C = pos.shape[0], cells.shape[1]
     if pos.dtype != torch.float32 or cells.dtype != torch.float32 or l_cell.dtype != torch.float32:
         raise TypeError("the sensing kernels compute in float32: pos, cells and l_cell must be float32")
+    shapes = (tuple(pos.shape[2:]), tuple(cells.shape), tuple(cell_valid.shape), tuple(l_cell.shape))
+    if pos.ndim != 3 or shapes != ((2,), (E, C, 2), (E, C), (E,)):
+        raise ValueError(
+            f"the sensing kernels need pos [E, N, 2], cells [E, C, 2], cell_valid [E, C] and l_cell [E], got "
+            f"{tuple(pos.shape)}, {shapes[1]}, {shapes[2]}, {shapes[3]}"
+        )
+    if C == 0:
+        raise ValueError("no cells to sense: cells has 0 slots")
     if rule.layout == "paper" and (
         keys is None or tuple(keys.shape) != (E, C) or keys.dtype != torch.int64 or bool((keys < 0).any())
     ):
@@ -261,7 +271,7 @@ def sense_kernel(
     (``window_dist``) are computed only when read, from copies of the positions and cells."""
     E, N, _ = pos.shape
     C, m = cells.shape[1], rule.n_hc
-    _check(pos, cells, l_cell, rule, keys)
+    _check(pos, cells, cell_valid, l_cell, rule, keys)
     as_np = lambda t: t.detach().contiguous().numpy()
     pos_np, cells_np, valid = as_np(pos), as_np(cells), as_np(cell_valid)
     target = torch.empty(E, N, dtype=torch.long)
@@ -281,16 +291,33 @@ def sense_kernel(
     ids = torch.where(cell_valid, torch.arange(C), -1).unsqueeze(1).expand(E, N, C)  # a view, as sense_dense's
     obs_mask = obs_ids >= 0
     free_mask = free_ids >= 0 if official else obs_mask
-    snapshot = (pos_np.copy(), cells_np.copy(), valid.copy())  # the caller may change its tensors in place
+    distances = DenseDistances(pos_np.copy(), cells_np.copy(), valid.copy())  # the caller may change its own
+    return CellSensing(
+        target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, distances, obs_xy, free_xy
+    )
 
-    def window_distances() -> torch.Tensor:
+
+class DenseDistances:
+    """Dense sensing's distances, computed when called, from copies of the positions and cells sensed."""
+
+    def __init__(self, pos: np.ndarray, cells: np.ndarray, valid: np.ndarray) -> None:
+        self.pos, self.cells, self.valid = pos, cells, valid
+
+    def __call__(self) -> torch.Tensor:
+        (E, N, _), C = self.pos.shape, self.cells.shape[1]
         d = torch.empty(E, N, C, dtype=torch.float32)
-        _distances(*snapshot, d.numpy())
+        _distances(self.pos, self.cells, self.valid, d.numpy())
         return d
 
-    return CellSensing(
-        target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, window_distances, obs_xy, free_xy
-    )
+    def merged(self, fresh: DenseDistances, idx: torch.Tensor) -> DenseDistances:
+        """Still to be computed: the envs ``idx`` from ``fresh``'s copies (a partial reset)."""
+        rows = idx.cpu().numpy()
+        parts = []
+        for mine, theirs in ((self.pos, fresh.pos), (self.cells, fresh.cells), (self.valid, fresh.valid)):
+            part = mine.copy()
+            part[rows] = theirs[rows]
+            parts.append(part)
+        return DenseDistances(*parts)
 
 
 # ---------------------------------------------------------------------------------------------- grid
@@ -424,7 +451,7 @@ def sense_grid_kernel(
     centres in torch (the same float32 rounding), everything after in compiled passes."""
     E, N, _ = pos.shape
     C, m = cells.shape[1], rule.n_hc
-    _check(pos, cells, l_cell, rule, keys)
+    _check(pos, cells, cell_valid, l_cell, rule, keys)
     centre = window_centres(lattice, pos, l_cell, shape_index, cos, sin, offset)
     as_np = lambda t: t.detach().contiguous().numpy()
     W = lattice.offsets.numel()
@@ -459,5 +486,5 @@ def sense_grid_kernel(
     obs_mask = obs_ids >= 0
     free_mask = free_ids >= 0 if official else obs_mask
     return CellSensing(
-        target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, lambda: d, obs_xy, free_xy
+        target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, Computed(d), obs_xy, free_xy
     )
