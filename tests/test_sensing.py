@@ -274,3 +274,20 @@ def test_the_kernels_refuse_shapes_they_would_read_past():
     task = AssemblyTask(AssemblyConfig(shapes=("R",)), 1)
     with pytest.raises(ConfigError, match="C >= 1"):
         task.set_cells(torch.zeros(1, 0, 2), l_cell=0.1)
+
+
+def test_the_set_bytes_are_listed_in_order_whatever_the_runs():
+    """The kernel lists a robot's sensed cells a word of eight at a time: runs, single cells, a partial last
+    word, nothing and everything."""
+    from lamarl.tasks.sensing_kernel import _list_set
+
+    g = np.random.default_rng(0)
+    for n in (1, 7, 8, 9, 63, 484):
+        for density in (0.0, 0.1, 0.5, 0.97, 1.0):
+            mask = np.zeros(8 * ((n + 7) // 8), np.uint8)
+            mask[:n] = g.random(n) < density
+            if n > 20:
+                mask[3:19] = 1  # two whole words and pieces
+            out = np.empty(n + 1, np.int32)
+            k = _list_set(mask, out)
+            assert out[:k].tolist() == np.flatnonzero(mask).tolist(), (n, density)

@@ -105,6 +105,30 @@ def _nearest(d2, nan):
 
 
 @_jit
+def _list_set(mask, out):
+    """The indices of ``mask``'s set bytes into ``out``, ascending; returns their count. Eight bytes are read
+    as one word: a robot senses runs of consecutive cells (a shape's cells are numbered row by row), so most
+    words are all clear or all set, and those take one test."""
+    words = mask.view(np.uint64)
+    every = np.uint64(0x0101010101010101)  # unsigned: numba compares uint64 with an int64 literal in float64
+    k = 0
+    for w in range(words.shape[0]):
+        word = words[w]
+        if word == np.uint64(0):
+            continue
+        base = 8 * w
+        if word == every:
+            for i in range(8):
+                out[k + i] = base + i
+            k += 8
+        else:
+            for i in range(8):
+                out[k] = base + i
+                k += mask[base + i]
+    return k
+
+
+@_jit
 def _decide(
     pos, cells, valid, l_cell, t_avoid, t_sense, c_inside, official, keys, target, inside, occupied, obs_ids, free_ids,
     obs_xy, free_xy,
@@ -118,6 +142,7 @@ def _decide(
     free = np.empty(C + 1, np.int64)
     score = np.empty(C, np.int64)
     sensed = np.empty((N, C + 1), np.int32)
+    mask = np.zeros(8 * ((C + 7) // 8), np.uint8)  # its padding stays 0
     n_sensed = np.empty(N, np.int64)
     x, y, d2 = np.empty(C, _f32), np.empty(C, _f32), np.empty(C, _f32)
     for e in range(E):
@@ -131,13 +156,10 @@ def _decide(
             nan = _squared_row(x, y, ok, pos[e, n, 0], pos[e, n, 1], d2)
             target[e, n], root = _nearest(d2, nan)
             inside[e, n] = root < limit
-            for c in range(C):  # apart from the list below, so that it is vectorised
+            for c in range(C):  # apart from the list below, so that they are vectorised
                 occ[c] |= d2[c] < t_avoid
-            row, k = sensed[n], 0
-            for c in range(C):
-                row[k] = c
-                k += d2[c] < t_sense
-            n_sensed[n] = k
+                mask[c] = d2[c] < t_sense
+            n_sensed[n] = _list_set(mask, sensed[n])
         for n in range(N):
             outside = (
                 official and not inside[e, n]
