@@ -4,11 +4,10 @@ forty tensor passes over ``[E, N, C]`` (dense) or ``[E, N, W]`` (the grid's wind
 
 Distances are correctly rounded float32 roots of ``dx^2 + dy^2``, as :func:`lamarl.tasks.sensing.distance`
 takes them, so that the kernels and the torch paths compare the very same numbers with every threshold.
-The dense kernel does not even store them: it recomputes each robot's squared distances in each of its
-two passes (storing ``[E, N, C]`` floats cost more than the arithmetic: a third of a step at 1024 envs, most
-of it the first touch of fresh memory) and compares them with squared thresholds that are exactly
-equivalent (:func:`squared_threshold`); the distances themselves are computed when a controller reads
-them. Thresholds are compared in float32, as torch compares a float32 tensor with a Python number.
+The dense kernel does not even store them: it keeps one robot's squared distances at a time (storing
+``[E, N, C]`` floats cost more than the arithmetic: a third of a step at 1024 envs, most of it the first
+touch of fresh memory) and compares them with squared thresholds that are exactly equivalent
+(:func:`squared_threshold`); the distances themselves are computed when a controller reads them. Thresholds are compared in float32, as torch compares a float32 tensor with a Python number.
 ``tests/test_sensing.py`` checks the equality on random rollouts of both layouts.
 
 numba compiles the kernels on first use (a few seconds; cached on disk after that). The task imports this
@@ -135,8 +134,8 @@ def _decide(
 ):  # fmt: skip
     """Every decision of dense sensing from squared distances, never stored for more than a robot: a distance
     below a threshold is a square below :func:`squared_threshold`. The first pass finds each robot's nearest
-    cell, marks occupancy and lists the cells it senses; the second keeps the unoccupied ones. The lists are
-    built without branches (every cell is written, the count moves when it qualifies)."""
+    cell, marks occupancy and lists the cells it senses (:func:`_list_set`); the second keeps the unoccupied
+    ones, without branches (every cell is written, the count moves when it qualifies)."""
     E, N, C = pos.shape[0], pos.shape[1], cells.shape[1]
     listed = np.empty(C + 1, np.int64)
     free = np.empty(C + 1, np.int64)
