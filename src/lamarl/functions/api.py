@@ -84,10 +84,11 @@ class Snapshot:
         return Snapshot(**values)
 
 
-def snapshot_from_task(task: Task) -> Snapshot:
+def snapshot_from_task(task: Task, *, for_reward: bool = False) -> Snapshot:
     """Copy what the task's state view shows the robots into a :class:`Snapshot`.
 
-    The cells are the *unoccupied* sensed ones (``free_cell_*``), whatever the observation layout lists."""
+    The cells are the *unoccupied* sensed ones (``free_cell_*``), whatever the observation layout lists.
+    ``for_reward``: the ``r_avoid`` constant is the reward's (``state.reward_r_avoid``), else the prior's."""
     state = task.state
     p = state.perception
     pos = state.position.double()
@@ -103,7 +104,7 @@ def snapshot_from_task(task: Task) -> Snapshot:
         cell_pos=to_np(p.free_cell_pos.double()),
         cell_mask=to_np(p.free_cell_mask),
         l_cell=to_np(state.l_cell.double()),
-        r_avoid=float(state.function_r_avoid),
+        r_avoid=float(state.reward_r_avoid if for_reward else state.function_r_avoid),
         r_sense=float(state.r_sense),
     )
 

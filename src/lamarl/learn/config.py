@@ -143,6 +143,12 @@ class TrainConfig(BaseModel):
         authors=None,
         gt=0,
     )
+    reward_margin: float | None = Field(
+        None,
+        gt=0,
+        description="the generated reward alone gets r_avoid x this, while the prior keeps function_margin's; "
+        "unset: the reward gets what the prior gets. An explicit task.reward_r_avoid wins",
+    )
     precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = Field(0, description="seed of every generator (the authors' code: 226)")
     device: str = Field("cpu", description="cpu or cuda")
@@ -214,6 +220,8 @@ class TrainConfig(BaseModel):
         update = {"obs_layout": self.obs_layout, "max_steps": self.episode_length}
         if self.function_margin is not None and self.task.function_r_avoid is None:  # scales with any r_avoid
             update["function_r_avoid"] = round(self.function_margin * self.task.r_avoid, 12)
+        if self.reward_margin is not None and self.task.reward_r_avoid is None:
+            update["reward_r_avoid"] = round(self.reward_margin * self.task.r_avoid, 12)
         self.task = self.task.model_copy(update=update)
         if self.buffer_rows < self.batch_size:
             raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")

@@ -110,6 +110,12 @@ class AssemblyConfig(BaseModel):
         description="r_avoid the generated functions are given (m); None: r_avoid. A value above "
         "r_avoid is a safety margin: their repulsion and collision test act before a collision is counted",
     )
+    reward_r_avoid: float | None = Field(
+        None,
+        gt=0,
+        description="r_avoid the generated reward alone is given (m); None: the functions' r_avoid. Lets the "
+        "prior keep a safety margin while the reward tests collisions at another distance",
+    )
     n_hn: int = Field(6, ge=0, description="neighbours in the observation n_hn")
     n_hc: int = Field(80, ge=0, description="cells in the observation n_hc")
     obs_layout: ObsLayout = "paper"
@@ -167,8 +173,9 @@ class AssemblyConfig(BaseModel):
         data = self.model_dump()
         for size in ("area", "cell_size", "offset_range"):
             data.pop(size)
-        if self.function_r_avoid is not None:  # a safety margin keeps its ratio to r_avoid
-            data["function_r_avoid"] = self.function_r_avoid * changes.get("r_avoid", self.r_avoid) / self.r_avoid
+        for margin in ("function_r_avoid", "reward_r_avoid"):  # a safety margin keeps its ratio to r_avoid
+            if getattr(self, margin) is not None:
+                data[margin] = getattr(self, margin) * changes.get("r_avoid", self.r_avoid) / self.r_avoid
         data["physics"] = {k: v for k, v in data["physics"].items() if k not in ("arena_half", "body_radius")}
         return AssemblyConfig.model_validate({**data, **changes})
 
@@ -176,6 +183,11 @@ class AssemblyConfig(BaseModel):
     def functions_r_avoid(self) -> float:
         """The ``r_avoid`` constant of the basic APIs (generated prior and reward)."""
         return self.r_avoid if self.function_r_avoid is None else self.function_r_avoid
+
+    @property
+    def rewards_r_avoid(self) -> float:
+        """The ``r_avoid`` constant the generated reward sees (the functions' unless ``reward_r_avoid`` is set)."""
+        return self.functions_r_avoid if self.reward_r_avoid is None else self.reward_r_avoid
 
     @property
     def obs_dim(self) -> int:
@@ -323,6 +335,7 @@ class AssemblyTask:
             r_avoid=cfg.r_avoid,
             r_sense=cfg.r_sense,
             function_r_avoid=cfg.functions_r_avoid,
+            reward_r_avoid=cfg.rewards_r_avoid,
             v_max=cfg.physics.v_max,
         )
 

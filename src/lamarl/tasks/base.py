@@ -109,6 +109,7 @@ class StateView:
     r_avoid: float  # collision radius (m): a collision is closer than 2 r_avoid
     r_sense: float  # sensing radius (m)
     function_r_avoid: float  # the r_avoid the generated functions are given (m)
+    reward_r_avoid: float  # the r_avoid the generated reward is given (m): function_r_avoid unless set apart
     v_max: float  # per-component velocity limit (m/s)
 
     @property
