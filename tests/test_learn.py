@@ -90,6 +90,10 @@ def test_presets_and_methods():
 
     robots = tiny(task=AssemblyConfig(n_robots=8, r_avoid=0.5, r_sense=0.9))  # the paper's real robots
     assert robots.task.function_r_avoid == 0.65  # the margin scales with r_avoid, never below it
+    assert tuned.task.reward_r_avoid is None and tuned.task.rewards_r_avoid == 0.13  # the reward gets the prior's
+    apart = tiny(reward_margin=1.0)  # the prior keeps its margin, the reward tests contact
+    assert (apart.task.function_r_avoid, apart.task.reward_r_avoid) == (0.13, 0.1)
+    assert apart.task.with_swarm(r_avoid=0.5).reward_r_avoid == pytest.approx(0.5)
     with pytest.raises(ConfigError, match="alpha > 0"):
         tiny(alpha=0.0)
     with pytest.raises(ValueError):
@@ -746,3 +750,25 @@ def test_keep_best_and_keep_last_flags(tmp_path, flag, selected):
     assert result.exit_code == 0, result.output
     assert load_policy_file(run / "policy.pt")[1]["selected"] == selected
     assert (run / "policy_last.pt").exists() == (flag == "--keep-best")
+
+
+def test_the_reward_margin_reaches_the_reward_and_not_the_prior(tmp_path):
+    """With ``reward_margin=1`` the reward's basic APIs give r_avoid 0.1 m while the prior's keep 0.13 m. A bundle
+    whose functions report the constant they were given shows which one each saw, in training's own calls."""
+    from lamarl.functions.bundle import load_bundle, read_meta, resolve_bundle, write_bundle
+    from lamarl.tasks.assembly import AssemblyTask
+
+    bundle = write_bundle(
+        tmp_path / "echo",
+        policy_source="def robot_policy():\n    position, _ = get_robot_position_and_velocity()\n"
+        "    return np.zeros_like(position) + r_avoid\n",
+        reward_source="def compute_reward():\n    position, _ = get_robot_position_and_velocity()\n"
+        "    return np.zeros(position.shape[:2]) + (r_avoid < 0.12)\n",
+        meta=read_meta(resolve_bundle("paper")),
+    )
+    echo = load_bundle(bundle)
+    for margin, reward in ((None, 0.0), (1.0, 1.0)):
+        task = AssemblyTask(tiny(reward_margin=margin).task, n_envs=2)
+        task.reset(seed=0)
+        assert torch.allclose(echo.prior_action(task), torch.tensor(0.13))  # the prior keeps its margin
+        assert torch.equal(echo.reward(task), torch.full((2, task.config.n_robots), reward))

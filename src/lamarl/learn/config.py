@@ -147,7 +147,8 @@ class TrainConfig(BaseModel):
         None,
         gt=0,
         description="the generated reward alone gets r_avoid x this, while the prior keeps function_margin's; "
-        "unset: the reward gets what the prior gets. An explicit task.reward_r_avoid wins",
+        "unset: the reward gets what the prior gets (1.0 covers a little more and collides, "
+        "docs/study_collisions.md round 11). An explicit task.reward_r_avoid wins",
     )
     precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
     seed: int = Field(0, description="seed of every generator (the authors' code: 226)")
