@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from lamarl.device import has_native_bf16
 from lamarl.learn.train import TrainConfig, Trainer
 
 
@@ -137,6 +138,8 @@ def main() -> None:
         f"{eff['update_gflops']:.1f} GFLOP/s; a plain [512, 180] @ [180, 180] matmul in the same run: "
         f"{eff['matmul_gflops']:.1f} GFLOP/s (the update reaches {eff['update_gflops'] / eff['matmul_gflops']:.0%} of it)"
     )
+    if not has_native_bf16("cpu"):
+        print("bf16: this CPU has no native bf16 matmuls (AVX512-BF16 / AMX), so torch emulates them")
 
 
 if __name__ == "__main__":

@@ -57,3 +57,14 @@ def test_bad_config_files_are_clear(tmp_path):
     unknown.write_text(json.dumps({"learning_rate": 0.1}))
     res = runner.invoke(app, ["train", "--config", str(unknown), "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "learning_rate" in str(res.exception)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_bf16_on_a_machine_without_native_bf16_warns(tmp_path, monkeypatch, native):
+    """bf16 is emulated on CPUs without AVX512-BF16 / AMX (several times slower than fp32): say so, and train."""
+    monkeypatch.setattr("lamarl.cli.train.has_native_bf16", lambda device: native)
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps(_tiny(episodes=1, precision="bf16")))
+    res = runner.invoke(app, ["train", "--config", str(path), "--out", str(tmp_path / "run"), "--json"])
+    assert res.exit_code == 0, res.output
+    assert ("no native bf16" in res.stderr) is not native

@@ -23,3 +23,15 @@ def resolve_device(name: str | torch.device) -> torch.device:
     if device.index is not None and device.index >= torch.cuda.device_count():
         raise ConfigError(f"device {str(name)!r} requested but this machine has {torch.cuda.device_count()} GPU(s)")
     return device
+
+
+def has_native_bf16(device: str | torch.device) -> bool:
+    """Whether bf16 matmuls run in hardware here. A CPU without AVX512-BF16 or AMX emulates them: bf16 updates
+    then take several times as long as fp32 ones (about 8x on an AVX2-only EPYC, docs/benchmarks.md)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    try:  # torch's own test for oneDNN's bf16 kernels (a private op: absent means unknown, taken as no)
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr, swarm_fields
+from lamarl.device import has_native_bf16
 from lamarl.errors import ConfigError, validation_message
 from lamarl.runs import default_run_dir
 
@@ -222,6 +223,11 @@ def train(
     if config is not None and config.suffix.lower() != ".json":  # config.json is always there
         write_config_file(cfg, trainer.run_dir / f"config{config.suffix.lower()}")
     stderr.print(f"training {cfg.method} ({cfg.preset} preset, bundle {cfg.functions}) -> {trainer.run_dir}")
+    if cfg.precision == "bf16" and not has_native_bf16(cfg.device):
+        stderr.print(
+            f"warning: precision bf16 on {cfg.device}, which has no native bf16 matmuls: the updates are emulated "
+            "and run several times slower than fp32 (use the default fp32 here)"
+        )
     _run(trainer, json_out, log_every)
 
 

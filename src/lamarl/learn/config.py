@@ -150,7 +150,11 @@ class TrainConfig(BaseModel):
         "unset: the reward gets what the prior gets (1.0 covers a little more and collides, "
         "docs/study_collisions.md round 11). An explicit task.reward_r_avoid wins",
     )
-    precision: Literal["fp32", "bf16"] = Field("fp32", description="bf16: autocast matmuls in the updates (faster)")
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16: autocast matmuls in the updates (faster where the CPU or GPU has bf16 in hardware; "
+        "emulated, several times slower, elsewhere)",
+    )
     seed: int = Field(0, description="seed of every generator (the authors' code: 226)")
     device: str = Field("cpu", description="cpu or cuda")
     eval_every: int = Field(50, ge=1, description="evaluate every this many episodes")
