@@ -27,7 +27,7 @@ def resolve_device(name: str | torch.device) -> torch.device:
 
 def has_native_bf16(device: str | torch.device) -> bool:
     """Whether bf16 matmuls run in hardware here. A CPU without AVX512-BF16 or AMX emulates them: bf16 updates
-    then take several times as long as fp32 ones (about 8x on an AVX2-only EPYC, docs/benchmarks.md)."""
+    then take several times as long as fp32 ones (an episode 7x on an AVX2-only EPYC, docs/benchmarks.md)."""
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()

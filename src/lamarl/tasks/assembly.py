@@ -181,7 +181,8 @@ class AssemblyConfig(BaseModel):
 
     @property
     def functions_r_avoid(self) -> float:
-        """The ``r_avoid`` constant of the basic APIs (generated prior and reward)."""
+        """The ``r_avoid`` constant of the basic APIs: the generated prior's, and the reward's unless
+        ``reward_r_avoid`` is set."""
         return self.r_avoid if self.function_r_avoid is None else self.function_r_avoid
 
     @property
