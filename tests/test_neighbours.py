@@ -10,14 +10,15 @@ import torch
 from lamarl.controllers import MeanShiftController
 from lamarl.evaluate import boundary_cells, collision_places
 from lamarl.sim.neighbours import (
-    nearest_in_rows,
+    neighbours_in_pair_matrix,
+    neighbours_in_pair_matrix_torch,
     pair_distances,
     pair_values,
     use_list,
     within_radius,
     within_radius_torch,
 )
-from lamarl.sim.neighbours_kernel import nearest_in_rows as nearest_kernel
+from lamarl.sim.neighbours_kernel import neighbours_in_pair_matrix as pair_kernel
 from lamarl.sim.neighbours_kernel import within_radius_kernel
 from lamarl.sim.physics import PhysicsConfig, contact_forces
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
@@ -213,29 +214,55 @@ def test_pair_distances_are_the_lists_and_differentiable():
     assert torch.isfinite(wanted.grad).all() and torch.equal(pair_distances(wanted).detach(), d)
 
 
-@pytest.mark.parametrize("n", [30, 100])
-def test_the_nearest_partners_are_a_stable_sorts_first_ties_by_id_nan_last(n):
-    """The compiled pick (ranks for short rows, an insertion for long ones) equals a stable ascending sort:
-    equal distances by robot id, as the neighbour list orders them, and NaN after everything."""
+def _reference_neighbours(pair, n_slots, r_sense, contact):
+    """The four results by their definition, robot by robot in Python (float32 thresholds, as torch's)."""
+    E, N, _ = pair.shape
+    r, c = torch.tensor(r_sense, dtype=torch.float32), torch.tensor(contact, dtype=torch.float32)
+    ids = torch.full((E, N, n_slots), -1, dtype=torch.long)
+    collide, n_pairs = torch.zeros(E, N, dtype=torch.bool), torch.zeros(E, dtype=torch.long)
+    for e in range(E):
+        for i in range(N):
+            row = pair[e, i]
+            within = sorted((j for j in range(N) if row[j] < r), key=lambda j: (float(row[j]), j))  # -0 == +0
+            for h, j in enumerate(within[: min(n_slots, N - 1)]):
+                ids[e, i, h] = j
+            collide[e, i] = bool((row < c).any())
+            n_pairs[e] += int((row[i + 1 :] < c).sum())
+    return ids, ids >= 0, collide, n_pairs
+
+
+@pytest.mark.parametrize("n", [1, 2, 30, 100])
+def test_neighbours_in_the_pair_matrix_are_the_nearest_within_r_sense_ties_by_id(n):
+    """The compiled pass (ranks for a few candidates, an insertion for many) and torch's sort both give the
+    definition: the robots within r_sense, nearest first, equal distances by robot id, NaN never; contacts
+    and each env's pair count. Thresholds sit exactly on entries, and rows hold ties, NaN, inf, -0."""
     g = torch.Generator().manual_seed(n)
     pair = pair_distances(torch.rand(4, n, 2, generator=g))
-    pair[0, 0, 5] = pair[0, 0, 9] = pair[0, 0, 2] = 0.001  # a three-way tie among the nearest
-    pair[0, 1, 3] = math.nan
-    pair[1, 2, :] = math.nan
-    pair[2, 0, :] = math.inf
-    pair[3] = pair[3].round(decimals=1)  # many ties
-    pair[1, 0, :4] = torch.tensor([0.0, -0.0, -1.0, -2.0])  # -0 ties +0; negatives order as values
-    want_d, want_i = torch.sort(pair, dim=-1, stable=True)
-    for k in (1, 6, n - 1):
-        d, i = torch.empty(4, n, k), torch.empty(4, n, k, dtype=torch.long)
-        nearest_kernel(pair.numpy(), d.numpy(), i.numpy())
-        assert torch.equal(i, want_i[..., :k]), k
-        assert torch.equal(d.nan_to_num(-1.0), want_d[..., :k].nan_to_num(-1.0)), k
-        got_d, got_i = nearest_in_rows(pair, k)
-        assert torch.equal(got_i, i) and torch.equal(got_d.nan_to_num(-1.0), d.nan_to_num(-1.0))
+    if n >= 30:
+        pair[0, 0, 5] = pair[0, 0, 9] = pair[0, 0, 2] = 0.001  # a three-way tie among the nearest
+        pair[0, 1, 3] = math.nan
+        pair[1, 2, :] = math.nan
+        pair[2, 0, :] = math.inf
+        pair[3] = pair[3].round(decimals=1)  # many ties
+        pair[1, 0, :4] = torch.tensor([0.0, -0.0, -1.0, -2.0])  # -0 ties +0; negatives order as values
+    on_entry = float(pair[3, 0, -1]) if n > 1 else 0.5
+    for n_slots in (0, 1, 6, n + 2):
+        for r_sense, contact in ((0.4, 0.2), (math.inf, on_entry), (on_entry, on_entry), (0.0, -1.0)):
+            want = _reference_neighbours(pair, n_slots, r_sense, contact) if n <= 30 else None
+            got = neighbours_in_pair_matrix(pair, n_slots, r_sense, contact)
+            torch_got = neighbours_in_pair_matrix_torch(pair, n_slots, r_sense, contact)
+            for name, a, b in zip(("ids", "mask", "collide", "n_pairs"), got, torch_got):
+                assert a.dtype == b.dtype and torch.equal(a, b), (name, n_slots, r_sense)
+            if want is not None:
+                for name, a, b in zip(("ids", "mask", "collide", "n_pairs"), got, want):
+                    assert torch.equal(a, b), (name, n_slots, r_sense)
 
 
-def test_the_nearest_partners_kernel_refuses_more_than_a_row_holds():
-    pair = pair_distances(torch.rand(1, 3, 2))
-    with pytest.raises(ValueError, match="K <= P"):
-        nearest_kernel(pair.numpy(), torch.empty(1, 3, 6).numpy(), torch.empty(1, 3, 6, dtype=torch.long).numpy())
+def test_neighbours_in_the_pair_matrix_refuse_a_matrix_that_is_not_square():
+    pair = pair_distances(torch.rand(1, 3, 2))[:, :, :2]
+    with pytest.raises(ValueError, match=r"\[E, N, N\]"):
+        neighbours_in_pair_matrix(pair, 6, 0.4, 0.2)
+    out = torch.empty(1, 3, 6, dtype=torch.long)
+    with pytest.raises(ValueError, match=r"\[E, N, N\]"):
+        pair_kernel(pair.contiguous().numpy(), 0.4, 0.2, out.numpy(), out.bool().numpy(),
+                    torch.empty(1, 3, dtype=torch.bool).numpy(), torch.empty(1, dtype=torch.long).numpy())  # fmt: skip

@@ -51,19 +51,61 @@ def pair_distances(pos: torch.Tensor) -> torch.Tensor:
     return root((dx * dx + dy * dy).masked_fill(eye, 1.0)).masked_fill(eye, float("inf"))
 
 
-def nearest_in_rows(pair: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` nearest partners of each robot in the pair matrix ``pair`` ``[E, N, N]``: distances and
-    ids ``[E, N, k]``, nearest first, ties by robot id (as :func:`within_radius` orders them), NaN last.
-    A stable sort has that order; on the CPU a compiled insertion gives it 10x faster than torch's top-k
-    (which has no tie rule) at 1024 envs of 30 robots."""
+def neighbours_in_pair_matrix(
+    pair: torch.Tensor, n_slots: int, r_sense: float, contact: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What perception reads off the pair matrix ``pair`` ``[E, N, N]``: each robot's neighbours within
+    ``r_sense``, nearest first, ties by robot id (as :func:`within_radius` orders them), at most
+    ``min(n_slots, N - 1)`` of them, as ids ``[E, N, n_slots]`` (-1 padded) and a mask; whether each robot is
+    closer than ``contact`` to another (``[E, N]``); and each env's count of such pairs (``[E]``).
+
+    The neighbours are a stable ascending sort's first entries, masked where they reach ``r_sense``. On the
+    CPU one compiled pass per row gives all four, ranking only the robots within ``r_sense``."""
     E, N, P = pair.shape
-    compiled = kernel("lamarl.sim.neighbours_kernel", "nearest_in_rows") if pair.device.type == "cpu" else None
-    if compiled is not None and pair.dtype == torch.float32 and not pair.requires_grad and 0 < k <= P:
-        dist, ids = torch.empty(E, N, k, dtype=torch.float32), torch.empty(E, N, k, dtype=torch.long)
-        compiled(pair.detach().contiguous().numpy(), dist.numpy(), ids.numpy())
-        return dist, ids
-    dist, ids = torch.sort(pair, dim=-1, stable=True)
-    return dist[..., :k], ids[..., :k]
+    if P != N:
+        raise ValueError(f"the pair matrix must be [E, N, N], got {tuple(pair.shape)}")
+    compiled = (
+        kernel("lamarl.sim.neighbours_kernel", "neighbours_in_pair_matrix") if pair.device.type == "cpu" else None
+    )
+    if compiled is not None and pair.dtype == torch.float32 and not pair.requires_grad:
+        ids = torch.empty(E, N, n_slots, dtype=torch.long)
+        mask = torch.empty(E, N, n_slots, dtype=torch.bool)
+        collide, n_pairs = torch.empty(E, N, dtype=torch.bool), torch.empty(E, dtype=torch.long)
+        compiled(pair.detach().contiguous().numpy(), r_sense, contact, ids.numpy(), mask.numpy(), collide.numpy(),
+                 n_pairs.numpy())  # fmt: skip
+        return ids, mask, collide, n_pairs
+    return neighbours_in_pair_matrix_torch(pair, n_slots, r_sense, contact)
+
+
+def neighbours_in_pair_matrix_torch(
+    pair: torch.Tensor, n_slots: int, r_sense: float, contact: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`neighbours_in_pair_matrix` in tensor operations (any device)."""
+    E, N, _ = pair.shape
+    k = min(n_slots, N - 1)
+    near_d, near_id = torch.sort(pair, dim=-1, stable=True)
+    near_d, near_id = near_d[..., :k], near_id[..., :k]
+    mask = near_d < r_sense
+    pad = n_slots - k
+    ids = torch.cat([torch.where(mask, near_id, -1), near_id.new_full((E, N, pad), -1)], -1)
+    mask = torch.cat([mask, mask.new_zeros(E, N, pad)], -1)
+    close = pair < contact
+    return ids, mask, close.any(-1), torch.triu(close, diagonal=1).sum((1, 2))
+
+
+def neighbours_in_list(
+    ids: torch.Tensor, dist: torch.Tensor, n_slots: int, r_sense: float, contact: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`neighbours_in_pair_matrix`'s four results from a neighbour list (:func:`within_radius`'s ``ids`` and
+    ``dist`` ``[E, N, K]``, nearest first, which must reach ``r_sense`` and ``contact``)."""
+    E, N, K = dist.shape
+    k = min(n_slots, N - 1, K)
+    mask = dist[..., :k] < r_sense
+    pad = n_slots - k
+    near = torch.cat([torch.where(mask, ids[..., :k], -1), ids.new_full((E, N, pad), -1)], -1)
+    mask = torch.cat([mask, mask.new_zeros(E, N, pad)], -1)
+    close = dist < contact
+    return near, mask, close.any(-1), close.sum((1, 2)) // 2  # each pair is listed by both robots
 
 
 def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,5 +1,5 @@
-"""Robot pairs as compiled CPU loops (numba): the pair matrix, its nearest partners, and the neighbour list
-of :func:`lamarl.sim.neighbours.within_radius`.
+"""Robot pairs as compiled CPU loops (numba): the pair matrix, what perception reads off it (each robot's
+neighbours and contacts), and the neighbour list of :func:`lamarl.sim.neighbours.within_radius`.
 
 The list: a sort buckets the robots into the same square cells the torch version uses (sides a little
 wider than the radius); each robot's candidates are the robots of its 3 x 3 block; their distances' roots
@@ -41,67 +41,90 @@ def _after(a, b):
 
 
 @_jit
-def _insert_nearest(row, d, ids):
-    """``row``'s least ``K`` entries into ``d`` / ``ids``: an insertion into ``K`` places."""
-    K, m = d.shape[0], 0
-    for j in range(row.shape[0]):
+def _order_key(v, j, scratch):
+    """``v``'s sort key: its bits as an integer once -0 is made +0 and a negative's magnitude bits are flipped
+    (so integers order as the floats do), NaN the largest, the slot ``j`` in the low half to break ties."""
+    scratch[0] = v + _f32(0.0)  # -0 + 0 is +0
+    b = np.int64(scratch.view(np.int32)[0]) if v == v else np.int64(0x7FFFFFFF)
+    if b < 0:
+        b ^= 0x7FFFFFFF
+    return (b << 32) | j
+
+
+@_jit
+def _rank_candidates(row, cand, m, k, key, slot, scratch):
+    """The ``k`` least of ``row[cand[:m]]`` by rank into ``slot[:k]``: each candidate's rank is the count of
+    keys below its own, with no branch to mispredict (faster than an insertion for a handful of them)."""
+    for a in range(m):
+        key[a] = _order_key(row[cand[a]], cand[a], scratch)
+    for a in range(m):
+        ka, rank = key[a], 0
+        for b in range(m):
+            rank += key[b] < ka
+        slot[min(rank, k)] = cand[a]  # the ranks >= k land on slot k, unread
+
+
+@_jit
+def _insert_candidates(row, cand, m, k, slot, d):
+    """The same by an insertion into ``k`` places (``d`` their values): ranks cost ``m^2``, this ``m k``."""
+    filled = 0
+    for a in range(m):
+        j = cand[a]
         v = row[j]
-        if m < K:
-            h = m
-            m += 1
-        elif _after(d[K - 1], v):
-            h = K - 1
+        if filled < k:
+            h = filled
+            filled += 1
+        elif _after(d[k - 1], v):
+            h = k - 1
         else:
             continue
-        while h > 0 and _after(d[h - 1], v):
+        while h > 0 and _after(d[h - 1], v):  # strict: an equal value stays after the earlier slot
             d[h] = d[h - 1]
-            ids[h] = ids[h - 1]
+            slot[h] = slot[h - 1]
             h -= 1
         d[h] = v
-        ids[h] = j
+        slot[h] = j
 
 
 @_jit
-def _rank_nearest(row, d, ids, key, slot, scratch):
-    """The same by ranks: each entry's rank is the count of entries before it, with no branch to mispredict
-    (1.5x faster than the insertion for rows of 30). A float's bits, read as an integer, order it as its
-    value once -0 is made +0 and a negative's magnitude bits are flipped; NaN is made the largest, and the
-    slot in the low half breaks ties."""
-    P, K = row.shape[0], d.shape[0]
-    bits = scratch.view(np.int32)
-    for j in range(P):
-        v = row[j]
-        scratch[0] = v + _f32(0.0)  # -0 + 0 is +0
-        b = np.int64(bits[0]) if v == v else np.int64(0x7FFFFFFF)
-        if b < 0:
-            b ^= 0x7FFFFFFF
-        key[j] = (b << 32) | j
-    for j in range(P):
-        kj, r = key[j], 0
-        for i in range(P):
-            r += key[i] < kj
-        slot[min(r, K)] = j  # the ranks >= K land on slot K, unread
-    for h in range(K):
-        d[h] = row[slot[h]]
-        ids[h] = slot[h]
-
-
-@_jit
-def nearest_in_rows(pair, out_dist, out_ids):
-    """The ``K <= P`` least entries of each row of ``pair`` ``[E, N, P]``, least first, ties (-0 and +0 too)
-    by slot, NaN last (a stable ascending sort's first ``K``), into ``out_dist`` /
-    ``out_ids`` ``[E, N, K]``. torch's top-k sorts, and has no tie rule."""
+def neighbours_in_pair_matrix(pair, r_sense, contact, ids, mask, collide, n_pairs):
+    """Everything the task reads off the pair matrix ``pair`` ``[E, N, N]``, in one pass over each row: each
+    robot's neighbours within ``r_sense``, nearest first, ties by id, -1 padded (``ids`` / ``mask``
+    ``[E, N, K]``, at most ``N - 1`` of them); whether it is closer than ``contact`` to another robot
+    (``collide`` ``[E, N]``); and each env's count of such pairs (``n_pairs`` ``[E]``). Those within
+    ``r_sense``, nearest first, are the first entries of a stable ascending sort of the row (NaN last): only
+    they, usually a handful, are ranked. Thresholds compare in float32, as torch compares a float32 tensor
+    with a Python number."""
     E, N, P = pair.shape
-    K = out_dist.shape[2]
-    if K > P or out_ids.shape != out_dist.shape or out_dist.shape[:2] != (E, N):
-        raise ValueError("nearest_in_rows: the outputs must be [E, N, K] with K <= P")
-    key, slot, scratch = np.empty(P, np.int64), np.empty(K + 1, np.int64), np.empty(1, _f32)
+    K = ids.shape[2]
+    if P != N or mask.shape != ids.shape or ids.shape[:2] != (E, N) or collide.shape != (E, N) or n_pairs.shape != (E,):
+        raise ValueError("neighbours_in_pair_matrix: pair must be [E, N, N], ids and mask [E, N, K], collide [E, N]")
+    k = max(min(K, N - 1), 0)
+    r, c = _f32(r_sense), _f32(contact)
+    cand, key, scratch = np.empty(N, np.int64), np.empty(N, np.int64), np.empty(1, _f32)
+    slot, d = np.empty(k + 1, np.int64), np.empty(k + 1, _f32)
     for e in range(E):
+        count = 0
         for n in range(N):
-            if P <= 64:  # ranks cost P^2: short rows only
-                _rank_nearest(pair[e, n], out_dist[e, n], out_ids[e, n], key, slot, scratch)
+            row = pair[e, n]
+            m, hit = 0, False
+            for j in range(N):  # the candidates in slot order, without branches
+                v = row[j]
+                near = v < c
+                hit |= near
+                count += near and j > n
+                cand[m] = j
+                m += v < r
+            collide[e, n] = hit
+            if m <= 64:
+                _rank_candidates(row, cand, m, k, key, slot, scratch)
             else:
-                _insert_nearest(pair[e, n], out_dist[e, n], out_ids[e, n])
+                _insert_candidates(row, cand, m, k, slot, d)
+            take = min(m, k)
+            for h in range(K):
+                ids[e, n, h] = slot[h] if h < take else -1
+                mask[e, n, h] = h < take
+        n_pairs[e] = count
 
 
 @_jit

@@ -57,7 +57,13 @@ from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
 from lamarl.jit import kernel
 from lamarl.shapes import LETTERS, Region, Scaling, get_shape
-from lamarl.sim.neighbours import nearest_in_rows, pair_distances, use_list, within_radius
+from lamarl.sim.neighbours import (
+    neighbours_in_list,
+    neighbours_in_pair_matrix,
+    pair_distances,
+    use_list,
+    within_radius,
+)
 from lamarl.sim.physics import PhysicsConfig, integrate
 from lamarl.tasks.base import Box, EnvIndex, Perception, StateView
 from lamarl.tasks.sensing import (
@@ -537,30 +543,15 @@ class AssemblyTask:
         if self.pairs == "list":  # every robot within the widest pair rule, nearest first
             reach = max(cfg.r_sense, 2.0 * cfg.r_avoid)
             pair_ids, pair = within_radius(pos, reach, cfg.physics.arena_half)
+            neighbor_ids, nmask, collisions, n_collision_pairs = neighbours_in_list(
+                pair_ids, pair, cfg.n_hn, cfg.r_sense, 2.0 * cfg.r_avoid
+            )
         else:
             reach = math.inf
             pair_ids, pair = None, pair_distances(pos)
-        k = min(cfg.n_hn, N - 1, pair.shape[-1])
-        if k > 0:
-            if pair_ids is None:
-                near_d, near_id = nearest_in_rows(pair, k)
-            else:  # the list is sorted already
-                near_d, near_id = pair[..., :k], pair_ids[..., :k].clamp_min(0)
-            nmask = near_d < cfg.r_sense
-        else:
-            near_id = torch.zeros(E, N, 0, dtype=torch.long, device=self.device)
-            nmask = torch.zeros(E, N, 0, dtype=torch.bool, device=self.device)
-        if k < cfg.n_hn:  # fewer robots than n_hn
-            pad = cfg.n_hn - k
-            near_id = torch.cat([near_id, near_id.new_zeros(E, N, pad)], -1)
-            nmask = torch.cat([nmask, nmask.new_zeros(E, N, pad)], -1)
-        neighbor_ids = torch.where(nmask, near_id, torch.full_like(near_id, -1))
-        collide_pairs = pair < 2.0 * cfg.r_avoid
-        collisions = collide_pairs.any(-1)
-        if pair_ids is None:
-            n_collision_pairs = torch.triu(collide_pairs, diagonal=1).sum((1, 2))
-        else:  # each pair is listed by both robots
-            n_collision_pairs = collide_pairs.sum((1, 2)) // 2
+            neighbor_ids, nmask, collisions, n_collision_pairs = neighbours_in_pair_matrix(
+                pair, cfg.n_hn, cfg.r_sense, 2.0 * cfg.r_avoid
+            )
 
         keys = random_keys(self.generator, E, self.cells.shape[1], self.device) if cfg.obs_layout == "paper" else None
         rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc)
