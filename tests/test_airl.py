@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -114,6 +116,13 @@ def test_expert_collection_resumes_to_the_same_data_and_refuses_another(experts,
     assert torch.equal(first.frames, again.frames) and torch.equal(first.actions, again.actions)
     with pytest.raises(ConfigError, match="another collection"):
         collect_experts(copy, spec.model_copy(update={"seed": 6}))
+    # a collection written before a task field existed (its meta lacks the key) still resumes
+    meta = json.loads((copy / "experts.json").read_text())
+    del meta["task"]["reward_r_avoid"]
+    (copy / "experts.json").write_text(json.dumps(meta))
+    (copy / "chunk_00001.npz").unlink()
+    collect_experts(copy, spec)
+    assert torch.equal(ExpertData(copy).frames, first.frames)
     obs, act, next_obs, done, log_pi = first.sample(64, torch.Generator().manual_seed(0))
     assert obs.shape == next_obs.shape == (64, 192) and act.shape == (64, 2)
     assert done.sum() == 0 and log_pi.sum() == 0

@@ -68,3 +68,24 @@ def test_bf16_on_a_machine_without_native_bf16_warns(tmp_path, monkeypatch, nati
     res = runner.invoke(app, ["train", "--config", str(path), "--out", str(tmp_path / "run"), "--json"])
     assert res.exit_code == 0, res.output
     assert ("no native bf16" in res.stderr) is not native
+
+
+@pytest.mark.parametrize(("major", "native"), [(7, False), (8, True)])
+def test_native_bf16_on_a_gpu_is_the_compute_capability_not_torchs_emulation(monkeypatch, major, native):
+    """torch.cuda.is_bf16_supported() counts emulation (a V100 or T4 says yes); the check reads the capability
+    of the device asked for."""
+    import types
+
+    import torch
+
+    from lamarl.device import has_native_bf16
+
+    asked = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.version, "hip", None)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    monkeypatch.setattr(
+        torch.cuda, "get_device_properties", lambda i: asked.append(i) or types.SimpleNamespace(major=major)
+    )
+    assert has_native_bf16("cuda:1") is native and asked == [1]
+    assert has_native_bf16("cuda") is native and asked == [1, 0]

@@ -26,12 +26,19 @@ def resolve_device(name: str | torch.device) -> torch.device:
 
 
 def has_native_bf16(device: str | torch.device) -> bool:
-    """Whether bf16 matmuls run in hardware here. A CPU without AVX512-BF16 or AMX emulates them: bf16 updates
-    then take several times as long as fp32 ones (an episode 7x on an AVX2-only EPYC, docs/benchmarks.md)."""
+    """Whether bf16 matmuls run in hardware on ``device``: a CPU with AVX512-BF16 or AMX, a GPU of compute
+    capability 8 or more (or ROCm). Elsewhere they are emulated, and bf16 updates take several times as long as
+    fp32 ones (an episode 7x on an AVX2-only EPYC, docs/benchmarks.md). torch's own tests answer "can it run
+    bf16", emulated included, so they are not asked."""
     device = torch.device(device)
     if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    try:  # torch's own test for oneDNN's bf16 kernels (a private op: absent means unknown, taken as no)
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
+        if not torch.cuda.is_available():
+            return False
+        if torch.version.hip:
+            return True
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        return torch.cuda.get_device_properties(index).major >= 8
+    try:  # private but long-standing probes of the CPU's features; absent means unknown, taken as no
+        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+    except AttributeError:
         return False

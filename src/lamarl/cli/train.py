@@ -174,6 +174,7 @@ def train(
     if resume is not None:
         trainer = Trainer.resume(resume, episodes=episodes)
         stderr.print(f"resuming {resume} at episode {trainer.episode}/{trainer.cfg.episodes}")
+        _warn_emulated_bf16(trainer.cfg)
         _run(trainer, json_out, log_every)
         return
     if obs_layout not in (None, "paper", "official"):
@@ -223,12 +224,16 @@ def train(
     if config is not None and config.suffix.lower() != ".json":  # config.json is always there
         write_config_file(cfg, trainer.run_dir / f"config{config.suffix.lower()}")
     stderr.print(f"training {cfg.method} ({cfg.preset} preset, bundle {cfg.functions}) -> {trainer.run_dir}")
+    _warn_emulated_bf16(cfg)
+    _run(trainer, json_out, log_every)
+
+
+def _warn_emulated_bf16(cfg) -> None:
     if cfg.precision == "bf16" and not has_native_bf16(cfg.device):
         stderr.print(
             f"warning: precision bf16 on {cfg.device}, which has no native bf16 matmuls: the updates are emulated "
             "and run several times slower than fp32 (use the default fp32 here)"
         )
-    _run(trainer, json_out, log_every)
 
 
 def register(app: typer.Typer) -> None:

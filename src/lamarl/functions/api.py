@@ -55,6 +55,7 @@ class Snapshot:
     l_cell: np.ndarray  # [E]
     r_avoid: float
     r_sense: float
+    reward_r_avoid: float | None = None  # the r_avoid the reward is given, where it differs from the prior's
 
     @property
     def n_envs(self) -> int:
@@ -84,11 +85,10 @@ class Snapshot:
         return Snapshot(**values)
 
 
-def snapshot_from_task(task: Task, *, for_reward: bool = False) -> Snapshot:
+def snapshot_from_task(task: Task) -> Snapshot:
     """Copy what the task's state view shows the robots into a :class:`Snapshot`.
 
-    The cells are the *unoccupied* sensed ones (``free_cell_*``), whatever the observation layout lists.
-    ``for_reward``: the ``r_avoid`` constant is the reward's (``state.reward_r_avoid``), else the prior's."""
+    The cells are the *unoccupied* sensed ones (``free_cell_*``), whatever the observation layout lists."""
     state = task.state
     p = state.perception
     pos = state.position.double()
@@ -104,8 +104,9 @@ def snapshot_from_task(task: Task, *, for_reward: bool = False) -> Snapshot:
         cell_pos=to_np(p.free_cell_pos.double()),
         cell_mask=to_np(p.free_cell_mask),
         l_cell=to_np(state.l_cell.double()),
-        r_avoid=float(state.reward_r_avoid if for_reward else state.function_r_avoid),
+        r_avoid=float(state.function_r_avoid),
         r_sense=float(state.r_sense),
+        reward_r_avoid=float(state.reward_r_avoid),
     )
 
 
@@ -205,15 +206,18 @@ def api_names(mode: Mode) -> list[str]:
     return [n for n, v in vars(cls).items() if not n.startswith("_") and callable(v) and n != "bind"]
 
 
-def api_namespace(snapshot: Snapshot, mode: Mode, env: int = 0) -> tuple[dict, object]:
-    """Names the generated functions may call: bound API functions and the constants.
+def api_namespace(snapshot: Snapshot, mode: Mode, env: int = 0, kind: str = "policy") -> tuple[dict, object]:
+    """Names the generated functions may call: bound API functions and the constants. ``kind`` ``"reward"``
+    gives ``r_avoid`` the snapshot's ``reward_r_avoid`` where one is set.
 
     Returns the namespace and the API object (for a robot-mode runner to ``bind`` another env).
     """
     api = RobotAPI(snapshot, env) if mode == "robot" else BatchedAPI(snapshot)
     ns = {name: getattr(api, name) for name in api_names(mode)}
     ns.update(
-        r_avoid=snapshot.r_avoid,
+        r_avoid=snapshot.reward_r_avoid
+        if kind == "reward" and snapshot.reward_r_avoid is not None
+        else snapshot.r_avoid,
         r_sense=snapshot.r_sense,
         l_cell=float(snapshot.l_cell[env]) if mode == "robot" else snapshot.l_cell.copy(),
         n_robots=snapshot.n_robots,

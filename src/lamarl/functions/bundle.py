@@ -204,7 +204,7 @@ class FunctionBundle:
 
     def reward(self, task) -> torch.Tensor:
         """``[n_envs, n_robots]`` sparse reward (0/1) of the task's current state."""
-        out = self.compiled.reward(snapshot_from_task(task, for_reward=True))
+        out = self.compiled.reward(snapshot_from_task(task))
         return torch.as_tensor(np.asarray(out), dtype=torch.float32, device=task.device)
 
     def describe(self) -> str:

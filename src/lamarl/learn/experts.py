@@ -55,6 +55,16 @@ class ExpertSpec(BaseModel):
         return math.ceil(self.pairs / self.rows_per_chunk)
 
 
+def _comparable(spec: ExpertSpec) -> dict:
+    """The spec without its command, its task as a config validated again: a collection written before a task
+    field existed holds that field's default, and still resumes."""
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    data = spec.model_dump(exclude={"command"})
+    data["task"] = AssemblyConfig.model_validate(spec.task).model_dump()
+    return data
+
+
 def _chunk_path(directory: Path, index: int) -> Path:
     return directory / f"chunk_{index:05d}.npz"
 
@@ -71,7 +81,7 @@ def collect_experts(
     meta = directory / META
     if meta.is_file():
         on_disk = ExpertSpec.model_validate_json(meta.read_text())
-        if on_disk.model_dump(exclude={"command"}) != spec.model_dump(exclude={"command"}):
+        if _comparable(on_disk) != _comparable(spec):
             raise ConfigError(
                 f"{directory} holds another collection ({on_disk.controller}, {on_disk.pairs} pairs, "
                 f"seed {on_disk.seed}); use another -o"

@@ -21,7 +21,7 @@ def _fill(pos, vel, neighbor_ids, neighbor_mask, in_region, target_cell, cell_po
     E, N, K = neighbor_ids.shape
     M = cell_pos.shape[2]
     zero, one = _f32(0.0), _f32(1.0)
-    flat_cells = cell_pos.reshape(E, N, 2 * M)  # a view: the caller passes contiguous arrays
+    flat_cells = np.ascontiguousarray(cell_pos).reshape(E, N, 2 * M)  # a view where it is contiguous already
     for e in range(E):
         for i in range(N):
             row = out[e, i]

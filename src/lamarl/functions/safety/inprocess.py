@@ -135,7 +135,7 @@ class Program:
     def _run(self, snapshot: Snapshot, reverse: bool) -> np.ndarray:
         n_envs, n_robots = snapshot.n_envs, snapshot.n_robots
         tail = (2,) if self.kind == "policy" else ()
-        namespace, api = api_namespace(snapshot, self.mode)
+        namespace, api = api_namespace(snapshot, self.mode, kind=self.kind)
         self.globals.update(namespace)
         fn = self.fn
         if self.mode == "batched":
