@@ -106,7 +106,7 @@ def snapshot_from_task(task: Task) -> Snapshot:
         l_cell=to_np(state.l_cell.double()),
         r_avoid=float(state.function_r_avoid),
         r_sense=float(state.r_sense),
-        reward_r_avoid=float(state.reward_r_avoid),
+        reward_r_avoid=None if state.reward_r_avoid is None else float(state.reward_r_avoid),
     )
 
 

@@ -109,8 +109,8 @@ class StateView:
     r_avoid: float  # collision radius (m): a collision is closer than 2 r_avoid
     r_sense: float  # sensing radius (m)
     function_r_avoid: float  # the r_avoid the generated functions are given (m)
-    reward_r_avoid: float  # the r_avoid the generated reward is given (m): function_r_avoid unless set apart
     v_max: float  # per-component velocity limit (m/s)
+    reward_r_avoid: float | None = None  # the r_avoid the generated reward is given (m); None: function_r_avoid
 
     @property
     def n_envs(self) -> int:
