@@ -81,14 +81,8 @@ def neighbours_in_pair_matrix_torch(
     pair: torch.Tensor, n_slots: int, r_sense: float, contact: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`neighbours_in_pair_matrix` in tensor operations (any device)."""
-    E, N, _ = pair.shape
-    k = min(n_slots, N - 1)
     near_d, near_id = torch.sort(pair, dim=-1, stable=True)
-    near_d, near_id = near_d[..., :k], near_id[..., :k]
-    mask = near_d < r_sense
-    pad = n_slots - k
-    ids = torch.cat([torch.where(mask, near_id, -1), near_id.new_full((E, N, pad), -1)], -1)
-    mask = torch.cat([mask, mask.new_zeros(E, N, pad)], -1)
+    ids, mask = _within(near_d, near_id, min(n_slots, pair.shape[1] - 1), n_slots, r_sense)
     close = pair < contact
     return ids, mask, close.any(-1), torch.triu(close, diagonal=1).sum((1, 2))
 
@@ -98,14 +92,19 @@ def neighbours_in_list(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`neighbours_in_pair_matrix`'s four results from a neighbour list (:func:`within_radius`'s ``ids`` and
     ``dist`` ``[E, N, K]``, nearest first, which must reach ``r_sense`` and ``contact``)."""
-    E, N, K = dist.shape
-    k = min(n_slots, N - 1, K)
+    near, mask = _within(dist, ids, min(n_slots, dist.shape[1] - 1, dist.shape[2]), n_slots, r_sense)
+    close = dist < contact
+    return near, mask, close.any(-1), close.sum((1, 2)) // 2  # each pair is listed by both robots
+
+
+def _within(dist: torch.Tensor, ids: torch.Tensor, k: int, n_slots: int, r_sense: float):
+    """The first ``k`` of rows sorted nearest first, masked where they reach ``r_sense``, padded to ``n_slots``
+    with id -1."""
+    E, N, _ = dist.shape
     mask = dist[..., :k] < r_sense
     pad = n_slots - k
     near = torch.cat([torch.where(mask, ids[..., :k], -1), ids.new_full((E, N, pad), -1)], -1)
-    mask = torch.cat([mask, mask.new_zeros(E, N, pad)], -1)
-    close = dist < contact
-    return near, mask, close.any(-1), close.sum((1, 2)) // 2  # each pair is listed by both robots
+    return near, torch.cat([mask, mask.new_zeros(E, N, pad)], -1)
 
 
 def within_radius(pos: torch.Tensor, radius: float, extent: float) -> tuple[torch.Tensor, torch.Tensor]:
