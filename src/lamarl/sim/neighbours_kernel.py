@@ -116,7 +116,9 @@ def neighbours_in_pair_matrix(pair, r_sense, contact, ids, mask, collide, n_pair
                 cand[m] = j
                 m += v < r
             collide[e, n] = hit
-            if m <= 64:
+            if k == 0:  # no slot to fill (n_hn 0 or a lone robot)
+                pass
+            elif m <= 64:
                 _rank_candidates(row, cand, m, k, key, slot, scratch)
             else:
                 _insert_candidates(row, cand, m, k, slot, d)
