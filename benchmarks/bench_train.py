@@ -4,7 +4,9 @@ Run on demand (not a test):  python benchmarks/bench_train.py [--quick] [--threa
 Baseline measured in the same run: one environment at a time (the authors' loop structure); the
 vectorised configurations print their speed-up over it. The authors' own code takes 0.75-0.82 s per
 episode on the 2-core reference machine (measured once with their training loop, 1 torch thread; their
-code is not part of this repository, so that number is not re-measured here).
+code is not part of this repository, so that number is not re-measured here). The overlapped row
+(``overlap_updates``) runs each rollout beside the previous one's updates: its parts overlap in time, so they
+add up to more than its seconds per episode.
 """
 
 from __future__ import annotations
@@ -32,15 +34,13 @@ def one_iteration(
             preset=preset, episodes=10_000, envs=envs, seed=0, precision=precision, device=device, **overrides
         )
         trainer = Trainer(cfg, Path(tmp))
-        trainer.rollout()  # fill the buffer past one batch, warm up
-        trainer.train_steps()
+        trainer.iterate()  # fill the buffer past one batch, warm up
         per_episode, parts = [], []
         for _ in range(repeats):
             before = dict(trainer.timing)
             sync()
             t0 = time.perf_counter()
-            trainer.rollout()
-            trainer.train_steps()
+            trainer.iterate()  # with overlap_updates: this rollout beside the previous one's updates
             sync()
             per_episode.append((time.perf_counter() - t0) / envs)
             parts.append(
@@ -50,7 +50,7 @@ def one_iteration(
     return {
         "envs": envs,
         "device": device,
-        "precision": precision,
+        "precision": precision + (", overlapped" if overrides.get("overlap_updates") else ""),
         "seconds_per_episode": statistics.median(per_episode),
         **split,
     }
@@ -120,6 +120,7 @@ def main() -> None:
     configs = (1, 8) if args.quick else (1, 8, 32)
     rows = [one_iteration(e, args.preset, repeats) for e in configs]
     rows.append(one_iteration(configs[-1], args.preset, repeats, precision="bf16"))
+    rows.append(one_iteration(8, args.preset, repeats, overlap_updates=True))
     eff = update_efficiency(repeats=repeats)
     base = rows[0]["seconds_per_episode"]
     print(f"torch threads: {args.threads}, preset: {args.preset}, medians of {repeats} iterations\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -177,6 +178,75 @@ def test_nan_reward_stops_the_run_and_keeps_a_checkpoint(tmp_path):
     with pytest.raises(TrainingError, match="reward is NaN"):
         trainer.run()
     assert (tmp_path / "run" / "checkpoint.pt").is_file()
+
+
+def test_overlapped_updates_are_deterministic_make_every_update_and_act_with_the_snapshot(tmp_path):
+    """overlap_updates: the same seed gives the same run; as many updates as without overlap; each rollout acts
+    with the actor as it was when the rollout began, whatever the updates beside it do."""
+    cfg = tiny(seed=5, episodes=6, overlap_updates=True)
+    runs = [Trainer(cfg, tmp_path / name) for name in ("a", "b")]
+    seen: list[tuple[int, float]] = []  # (iteration, the acting weights' sum) at every step of a
+    explore, begin = runs[0]._explore, runs[0].iterate
+    starts: dict[int, float] = {}
+
+    def spy_explore(obs, sigma):
+        seen.append((runs[0].iteration, sum(float(p.sum()) for p in runs[0].acting_actor.parameters())))
+        return explore(obs, sigma)
+
+    def spy_begin():
+        starts[runs[0].iteration] = sum(float(p.detach().sum()) for p in runs[0].learner.actor.parameters())
+        return begin()
+
+    runs[0]._explore, runs[0].iterate = spy_explore, spy_begin
+    a, b = (t.run() for t in runs)
+    assert a["final_eval"] == b["final_eval"]
+    strip = lambda rows: [{k: v for k, v in r.items() if "second" not in k and "per_s" not in k} for r in rows]
+    assert strip(read_csv(tmp_path / "a" / "progress.csv")) == strip(read_csv(tmp_path / "b" / "progress.csv"))
+    serial = Trainer(tiny(seed=5, episodes=6), tmp_path / "serial")
+    serial.run()
+    assert runs[0].updates == serial.updates == 3 * cfg.envs * cfg.updates_per_episode
+    assert set(starts) == {0, 1, 2}
+    for iteration, weights in seen:  # constant within a rollout: the snapshot taken as it began
+        assert weights == pytest.approx(starts[iteration], rel=1e-6)
+    assert starts[1] == starts[0] and starts[2] != starts[1]  # rollout 2 ran beside the first updates
+    assert not torch.equal(torch.load(tmp_path / "a" / "policy.pt")["actor"]["net.0.weight"],
+                           torch.load(tmp_path / "serial" / "policy.pt")["actor"]["net.0.weight"])  # fmt: skip
+
+
+class NaNAfterBundle:
+    """A bundle whose reward goes NaN after ``calls`` calls (so while updates run beside the rollout)."""
+
+    has_prior = False
+
+    def __init__(self, calls: int) -> None:
+        self.calls = calls
+
+    def reward(self, task):
+        self.calls -= 1
+        value = float("nan") if self.calls < 0 else 0.0
+        return torch.full((task.n_envs, task.config.n_robots), value)
+
+
+def test_overlapped_updates_stop_cleanly_on_a_nan_reward_and_a_failing_update(tmp_path):
+    trainer = Trainer(tiny(method="no-prior", episodes=6, overlap_updates=True), tmp_path / "nan")
+    trainer.bundle = NaNAfterBundle(calls=15)  # rollout 2 of 3, while the first updates run
+    with pytest.raises(TrainingError, match="reward is NaN"):
+        trainer.run()
+    assert (tmp_path / "nan" / "checkpoint.pt").is_file() and trainer.pending_updates == 0
+    failing = Trainer(tiny(episodes=6, overlap_updates=True), tmp_path / "boom")
+
+    def boom(batch):
+        raise RuntimeError("update failed")
+
+    failing.learner.update = boom
+    with pytest.raises(RuntimeError, match="update failed"):  # raised on the main thread, not lost with the worker
+        failing.run()
+    lossy = Trainer(tiny(episodes=6, overlap_updates=True), tmp_path / "loss")
+    update = lossy.learner.update
+    lossy.learner.update = lambda batch: dataclasses.replace(update(batch), critic_loss=float("nan"))
+    with pytest.raises(TrainingError, match="loss critic_loss became nan"):
+        lossy.run()
+    assert (tmp_path / "loss" / "checkpoint.pt").is_file()
 
 
 def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):

@@ -150,6 +150,12 @@ class TrainConfig(BaseModel):
         "unset: the reward gets what the prior gets (1.0 covers a little more and collides, "
         "docs/study_collisions.md round 11). An explicit task.reward_r_avoid wins",
     )
+    overlap_updates: bool = Field(
+        False,
+        description="run each rollout while the previous rollout's updates run on a second thread (two cores "
+        "busy): the rollout acts with the actor from before those updates, one iteration older, and the updates "
+        "draw their batches from a generator of their own. Same seed, same numbers; not those of a run without it",
+    )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
         description="bf16: autocast matmuls in the updates (faster where the CPU or GPU has bf16 in hardware; "

@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -48,10 +49,33 @@ class TrainingError(LamarlError):
     """Training stopped: NaN loss, failing generated function, ... (the run directory keeps everything)."""
 
 
+class _Stopped(TrainingError):
+    """A failure found inside an iteration: :meth:`Trainer.run` saves a checkpoint once no update is running,
+    then raises it as a :class:`TrainingError`."""
+
+
 class TrainingInterrupted(TrainingError):
     """Ctrl-C: a checkpoint was saved and the message says how to resume."""
 
     exit_code = 130
+
+
+def _join(worker: threading.Thread | None) -> None:
+    """Wait for the update thread, even through Ctrl-C (raised once it is done), so that no checkpoint is
+    written while it changes the networks."""
+    interrupted = False
+    while worker is not None and worker.is_alive():
+        try:
+            worker.join()
+        except KeyboardInterrupt:
+            interrupted = True
+    if interrupted:
+        raise KeyboardInterrupt
+
+
+def _mean_losses(a: dict, b: dict) -> dict:
+    """Per key, the mean of two rounds of updates' mean losses (a key in one only keeps its value)."""
+    return {k: (a[k] + b[k]) / 2 if k in a and k in b else a.get(k, b.get(k)) for k in a | b}
 
 
 class Trainer:
@@ -103,6 +127,15 @@ class Trainer:
         self.buffer = ReplayBuffer(cfg.buffer_rows, cfg.task.obs_dim, 2, device=cfg.device)
         self.generator = torch.Generator(device=cfg.device)
         self.generator.manual_seed(cfg.seed + 1)
+        # overlap_updates: the updates run beside the next rollout, so they draw from a generator of their
+        # own (the two threads' draws would interleave otherwise), and the rollout acts with a copy of the actor
+        self.update_generator, self.acting_actor = self.generator, self.learner.actor
+        if cfg.overlap_updates:
+            self.update_generator = torch.Generator(device=cfg.device)
+            self.update_generator.manual_seed(cfg.seed + 2)
+            self.acting_actor = copy.deepcopy(self.learner.actor).requires_grad_(False)
+        #: overlap_updates: the first episode of the rollout in the buffer whose updates have not run yet
+        self.pending_updates: int | None = None
         self.experts = self.discriminator = None
         if cfg.experts:
             self._build_discriminator()
@@ -130,8 +163,7 @@ class Trainer:
                     self._periodic_evaluation()
                 while self.episode < cfg.episodes:
                     t0 = time.perf_counter()
-                    rollout = self._guarded_rollout()
-                    losses = self.train_steps()
+                    rollout, losses = self.iterate()
                     before = self.episode
                     self.episode += cfg.envs
                     self.iteration += 1
@@ -144,6 +176,9 @@ class Trainer:
                         self.save_checkpoint()
                     if self.progress:
                         self.progress(self.episode, cfg.episodes, {**row, **self.last_eval})
+            except _Stopped as stop:
+                self.save_checkpoint()
+                raise TrainingError(str(stop)) from None
             except KeyboardInterrupt:
                 self.save_checkpoint()
                 self.log.event(f"interrupted at episode {self.episode}; checkpoint saved")
@@ -192,8 +227,9 @@ class Trainer:
         }
 
     # ------------------------------------------------------------------ one iteration
-    def rollout(self) -> dict:
-        """``envs`` episodes with exploration; every robot-step goes into the buffer."""
+    def rollout(self, staged: list | None = None) -> dict:
+        """``envs`` episodes with exploration; every robot-step goes into the buffer, or (``staged``, while
+        updates sample the buffer on another thread) into that list, to be pushed in order afterwards."""
         cfg, task = self.cfg, self.task
         t0 = time.perf_counter()
         obs, _ = task.reset(seed=cfg.seed if not self._seeded else None)
@@ -214,7 +250,7 @@ class Trainer:
             # the actor is pulled towards the prior only as far as it can reach (a prior may ask for more)
             prior = self._guard("prior action", prior).clamp(-cfg.action_scale, cfg.action_scale)
             t4 = time.perf_counter()
-            self.buffer.push(
+            rows = (
                 obs.reshape(E * N, -1),
                 act.reshape(E * N, 2),
                 prior.reshape(E * N, 2),
@@ -223,6 +259,10 @@ class Trainer:
                 torch.zeros(E * N, device=task.device),
                 None if log_pi is None else log_pi.reshape(E * N),
             )
+            if staged is None:
+                self.buffer.push(*rows)
+            else:
+                staged.append(rows)
             total_reward += float(reward.mean())
             obs = next_obs
             self.timing["functions"] += (t1 - t0) + (t4 - t3)
@@ -237,7 +277,7 @@ class Trainer:
         exploration log-density (log pi, before the clamp)."""
         E, s = obs.shape[0], self.cfg.action_scale
         with torch.no_grad():
-            act = self.learner.actor(obs)
+            act = self.acting_actor(obs)
         noise = torch.randn(act.shape, generator=self.generator, device=act.device) * sigma
         act = (act + noise).clamp(-s, s)
         random_swarm = torch.rand(E, 1, 1, generator=self.generator, device=act.device) < self.cfg.epsilon
@@ -247,18 +287,20 @@ class Trainer:
             log_pi = torch.where(random_swarm[..., 0], uniform_log_pi(s), gaussian_log_pi(noise, sigma))
         return torch.where(random_swarm, uniform, act), log_pi
 
-    def train_steps(self) -> dict:
-        """``updates_per_episode * envs`` MADDPG updates; mean losses (``{}`` while the buffer fills)."""
+    def train_steps(self, first_episode: int) -> dict:
+        """The updates of the rollout of episodes ``first_episode, ...``: ``updates_per_episode * envs`` MADDPG
+        updates; mean losses (``{}`` while the buffer fills). It touches no generator but ``update_generator``,
+        so that it may run beside a rollout (``overlap_updates``)."""
         cfg = self.cfg
         if len(self.buffer) < cfg.batch_size or cfg.updates_per_episode == 0:
             return {}
         t0 = time.perf_counter()
-        out = self._discriminator_steps() if self.discriminator is not None else {}
+        out = self._discriminator_steps(first_episode) if self.discriminator is not None else {}
         sums = dict.fromkeys(LOSSES, 0.0)
         n = cfg.updates_per_episode * cfg.envs
         for _ in range(n):
             self.learner.alpha = alpha_at(cfg, self.updates)
-            batch = self.buffer.sample(cfg.batch_size, self.generator)
+            batch = self.buffer.sample(cfg.batch_size, self.update_generator)
             if self.discriminator is not None:  # AIRL: the current discriminator's reward, not the stored one
                 batch = batch._replace(reward=self.discriminator.reward(*self._airl_view(batch)))
             stats = self.learner.update(batch)
@@ -266,14 +308,62 @@ class Trainer:
             for k in sums:
                 sums[k] += getattr(stats, k)
         out.update({k: v / n for k, v in sums.items()})
-        for k, v in out.items():
-            if not math.isfinite(v):
-                self.save_checkpoint()
-                raise TrainingError(
-                    f"loss {k} became {v} at episode {self.episode}; stopped, checkpoint saved in {self.run_dir}"
-                )
         self.timing["updates"] += time.perf_counter() - t0
         return out
+
+    def _checked(self, losses: dict) -> dict:
+        for k, v in losses.items():
+            if not math.isfinite(v):
+                raise _Stopped(
+                    f"loss {k} became {v} at episode {self.episode}; stopped, checkpoint saved in {self.run_dir}"
+                )
+        return losses
+
+    def iterate(self) -> tuple[dict, dict]:
+        """One rollout of ``envs`` episodes and its updates (or, with ``overlap_updates``, the previous
+        rollout's, beside it); the rollout's statistics and the updates' mean losses. The caller counts the
+        episodes."""
+        if self.cfg.overlap_updates:
+            return self._overlapped_iteration()
+        rollout = self._guarded_rollout()
+        return rollout, self._checked(self.train_steps(self.episode))
+
+    def _overlapped_iteration(self) -> tuple[dict, dict]:
+        """``overlap_updates``: this rollout on this thread, acting with the actor as it is now, while the
+        previous rollout's updates run on another; then this rollout's rows go into the buffer. The last
+        rollout of the run also gets its updates, so a run makes as many as without overlap."""
+        self.acting_actor.load_state_dict(self.learner.actor.state_dict())
+        pending, staged, done = self.pending_updates, [], {}
+        worker = None
+        if pending is not None:
+            worker = threading.Thread(target=lambda: done.update(losses=self._caught(pending)), daemon=True)
+            worker.start()
+        try:
+            rollout = self._guarded_rollout(staged)
+        finally:
+            _join(worker)
+        losses = self._checked(self._result(done.get("losses", {})))
+        for rows in staged:
+            self.buffer.push(*rows)
+        self.pending_updates = self.episode
+        if self.episode + self.cfg.envs >= self.cfg.episodes:  # the last rollout: its updates too
+            last = self._checked(self.train_steps(self.episode))
+            self.pending_updates = None
+            losses = _mean_losses(losses, last)
+        return rollout, losses
+
+    def _caught(self, first_episode: int) -> dict | BaseException:
+        """train_steps on the worker thread: its exception, if any, is returned for the main thread to raise."""
+        try:
+            return self.train_steps(first_episode)
+        except BaseException as exc:  # re-raised on the main thread by _result
+            return exc
+
+    @staticmethod
+    def _result(value: dict | BaseException) -> dict:
+        if isinstance(value, BaseException):
+            raise value
+        return value
 
     # ------------------------------------------------------------------ AIRL
     def _build_discriminator(self) -> None:
@@ -301,15 +391,15 @@ class Trainer:
     def _airl_view(batch):
         return batch.obs, batch.act, batch.next_obs, batch.done, batch.log_pi
 
-    def _discriminator_steps(self) -> dict:
+    def _discriminator_steps(self, first_episode: int) -> dict:
         """The authors' schedule: ``disc_updates`` updates for every episode of this rollout that is a
         multiple of ``disc_every``, each on ``batch_size`` policy rows and ``expert_batch`` expert rows."""
         cfg = self.cfg
-        rounds = sum(1 for e in range(self.episode, self.episode + cfg.envs) if e % cfg.disc_every == 0)
+        rounds = sum(1 for e in range(first_episode, first_episode + cfg.envs) if e % cfg.disc_every == 0)
         stats = [
             self.discriminator.update(
-                self._airl_view(self.buffer.sample(cfg.batch_size, self.generator)),
-                self.experts.sample(cfg.expert_batch, self.generator),
+                self._airl_view(self.buffer.sample(cfg.batch_size, self.update_generator)),
+                self.experts.sample(cfg.expert_batch, self.update_generator),
             )
             for _ in range(rounds * cfg.disc_updates)
         ]
@@ -373,22 +463,20 @@ class Trainer:
 
     def _guard(self, name: str, value: torch.Tensor) -> torch.Tensor:
         if not torch.isfinite(value).all():
-            self.save_checkpoint()
-            raise TrainingError(
+            raise _Stopped(
                 f"{name} is NaN/inf at episode {self.episode}; stopped after saving the last good state in "
                 f"{self.run_dir} (lower the learning rates or check the function bundle)"
             )
         return value
 
-    def _guarded_rollout(self) -> dict:
+    def _guarded_rollout(self, staged: list | None = None) -> dict:
         """A rollout; a generated function that fails at run time stops the run after a checkpoint."""
         from lamarl.functions.safety import FunctionError
 
         try:
-            return self.rollout()
+            return self.rollout(staged)
         except FunctionError as exc:
-            self.save_checkpoint()
-            raise TrainingError(
+            raise _Stopped(
                 f"function bundle {self.cfg.functions!r} failed at episode {self.episode}: {exc}; "
                 f"checkpoint saved in {self.run_dir}"
             ) from None
@@ -408,6 +496,7 @@ class Trainer:
                 "eval_due": self.eval_due,
                 "task_generator": self.task.generator.get_state(),
                 "generator": self.generator.get_state(),
+                **({"update_generator": self.update_generator.get_state()} if self.cfg.overlap_updates else {}),
                 "torch_rng": torch.get_rng_state(),
                 "config": self.cfg.model_dump_json(),
                 **({"discriminator": self.discriminator.checkpoint()} if self.discriminator is not None else {}),
@@ -427,6 +516,8 @@ class Trainer:
         self.eval_due = bool(state.get("eval_due", False))
         self.task.generator.set_state(state["task_generator"])
         self.generator.set_state(state["generator"])
+        if self.cfg.overlap_updates and "update_generator" in state:
+            self.update_generator.set_state(state["update_generator"])
         torch.set_rng_state(state["torch_rng"])
         self._seeded = True
 
