@@ -34,7 +34,8 @@ def one_iteration(
             preset=preset, episodes=10_000, envs=envs, seed=0, precision=precision, device=device, **overrides
         )
         trainer = Trainer(cfg, Path(tmp))
-        trainer.iterate()  # fill the buffer past one batch, warm up
+        for _ in range(2 if overrides.get("overlap_updates") else 1):  # fill the buffer, warm the updates up
+            trainer.iterate()
         per_episode, parts = [], []
         for _ in range(repeats):
             before = dict(trainer.timing)

@@ -180,10 +180,14 @@ def test_nan_reward_stops_the_run_and_keeps_a_checkpoint(tmp_path):
     assert (tmp_path / "run" / "checkpoint.pt").is_file()
 
 
+#: no evaluation or checkpoint before the end, which would run the pending updates at once
+ONLY_AT_THE_END = dict(eval_every=100, checkpoint_every=100)
+
+
 def test_overlapped_updates_are_deterministic_make_every_update_and_act_with_the_snapshot(tmp_path):
     """overlap_updates: the same seed gives the same run; as many updates as without overlap; each rollout acts
     with the actor as it was when the rollout began, whatever the updates beside it do."""
-    cfg = tiny(seed=5, episodes=6, overlap_updates=True)
+    cfg = tiny(seed=5, episodes=6, overlap_updates=True, **ONLY_AT_THE_END)
     runs = [Trainer(cfg, tmp_path / name) for name in ("a", "b")]
     seen: list[tuple[int, float]] = []  # (iteration, the acting weights' sum) at every step of a
     explore, begin = runs[0]._explore, runs[0].iterate
@@ -202,7 +206,7 @@ def test_overlapped_updates_are_deterministic_make_every_update_and_act_with_the
     assert a["final_eval"] == b["final_eval"]
     strip = lambda rows: [{k: v for k, v in r.items() if "second" not in k and "per_s" not in k} for r in rows]
     assert strip(read_csv(tmp_path / "a" / "progress.csv")) == strip(read_csv(tmp_path / "b" / "progress.csv"))
-    serial = Trainer(tiny(seed=5, episodes=6), tmp_path / "serial")
+    serial = Trainer(tiny(seed=5, episodes=6, **ONLY_AT_THE_END), tmp_path / "serial")
     serial.run()
     assert runs[0].updates == serial.updates == 3 * cfg.envs * cfg.updates_per_episode
     assert set(starts) == {0, 1, 2}
@@ -228,12 +232,14 @@ class NaNAfterBundle:
 
 
 def test_overlapped_updates_stop_cleanly_on_a_nan_reward_and_a_failing_update(tmp_path):
-    trainer = Trainer(tiny(method="no-prior", episodes=6, overlap_updates=True), tmp_path / "nan")
+    overlapped = dict(episodes=6, overlap_updates=True, **ONLY_AT_THE_END)
+    trainer = Trainer(tiny(method="no-prior", **overlapped), tmp_path / "nan")
     trainer.bundle = NaNAfterBundle(calls=15)  # rollout 2 of 3, while the first updates run
     with pytest.raises(TrainingError, match="reward is NaN"):
         trainer.run()
-    assert (tmp_path / "nan" / "checkpoint.pt").is_file() and trainer.pending_updates == 0
-    failing = Trainer(tiny(episodes=6, overlap_updates=True), tmp_path / "boom")
+    assert (tmp_path / "nan" / "checkpoint.pt").is_file() and trainer.pending_updates is None
+    assert trainer.updates == 4  # the updates beside the failed rollout finished before the checkpoint
+    failing = Trainer(tiny(**overlapped), tmp_path / "boom")
 
     def boom(batch):
         raise RuntimeError("update failed")
@@ -241,12 +247,51 @@ def test_overlapped_updates_stop_cleanly_on_a_nan_reward_and_a_failing_update(tm
     failing.learner.update = boom
     with pytest.raises(RuntimeError, match="update failed"):  # raised on the main thread, not lost with the worker
         failing.run()
-    lossy = Trainer(tiny(episodes=6, overlap_updates=True), tmp_path / "loss")
+    lossy = Trainer(tiny(**overlapped), tmp_path / "loss")
     update = lossy.learner.update
     lossy.learner.update = lambda batch: dataclasses.replace(update(batch), critic_loss=float("nan"))
     with pytest.raises(TrainingError, match="loss critic_loss became nan"):
         lossy.run()
     assert (tmp_path / "loss" / "checkpoint.pt").is_file()
+
+
+def test_overlapped_updates_run_before_evaluations_and_checkpoints_and_resume_loses_none(tmp_path):
+    cfg = tiny(episodes=8, overlap_updates=True, eval_every=4, checkpoint_every=4, keep_policies=True)
+    whole = Trainer(cfg, tmp_path / "whole")
+    whole.run()
+    first = Trainer(cfg.model_copy(update={"episodes": 4}), tmp_path / "cut")
+    first.run()
+    resumed = Trainer.resume(tmp_path / "cut", episodes=8)
+    resumed.run()
+    assert whole.updates == resumed.updates == 8 * cfg.updates_per_episode
+    state = torch.load(tmp_path / "whole" / "checkpoint.prev.pt", weights_only=False)  # episode 4's
+    assert state["episode"] == 4 and state["updates"] == 4 * cfg.updates_per_episode
+    kept, _ = load_policy_file(tmp_path / "whole" / "policies" / "episode_000004.pt")
+    assert all(torch.equal(v, state["learner"]["actor"][k]) for k, v in kept.state_dict().items())
+
+
+def test_ctrl_c_while_the_updates_run_waits_for_them_before_the_checkpoint(tmp_path):
+    import threading
+
+    trainer = Trainer(tiny(episodes=6, overlap_updates=True, **ONLY_AT_THE_END), tmp_path / "c")
+    update, rollout = trainer.learner.update, trainer._guarded_rollout
+
+    def slow_update(batch):
+        time.sleep(0.15)
+        return update(batch)
+
+    def rollout_then_ctrl_c(staged=None):
+        out = rollout(staged)
+        if trainer.iteration == 1:  # the second rollout is done; its neighbour's updates are still running
+            threading.Timer(0.1, signal.raise_signal, (signal.SIGINT,)).start()
+        return out
+
+    trainer.learner.update, trainer._guarded_rollout = slow_update, rollout_then_ctrl_c
+    with pytest.raises(TrainingError, match="interrupted at episode 2"):
+        trainer.run()
+    assert threading.active_count() == 1  # no update thread outlived the run
+    state = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=False)
+    assert state["updates"] == trainer.updates == 4  # every update of the first rollout, none cut
 
 
 def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):
@@ -842,3 +887,20 @@ def test_the_reward_margin_reaches_the_reward_and_not_the_prior(tmp_path):
         task.reset(seed=0)
         assert torch.allclose(echo.prior_action(task), torch.tensor(0.13))  # the prior keeps its margin
         assert torch.equal(echo.reward(task), torch.full((2, task.config.n_robots), reward))
+
+
+def test_ship_actor_target_evaluates_keeps_and_saves_the_target_actor(tmp_path):
+    run = tmp_path / "t"
+    trainer = Trainer(tiny(episodes=4, eval_every=2, keep_policies=True, best_max_pairs=1e9, ship_actor="target"), run)
+    trainer.run()
+    target, online = trainer.learner.target_actor.state_dict(), trainer.learner.actor.state_dict()
+    assert any(not torch.equal(target[k], online[k]) for k in target)  # the soft updates lag behind
+    for name in ("policy_last.pt", "policies/episode_000004.pt"):
+        actor, header = load_policy_file(run / name)
+        assert header["ship_actor"] == "target"
+        assert all(torch.equal(actor.state_dict()[k], target[k]) for k in target)
+    scored = trainer.evaluate()
+    assert scored == trainer.last_eval  # the periodic evaluation scored the target actor
+    trainer.learner.target_actor.load_state_dict(online)
+    assert trainer.evaluate() != scored  # and follows it
+    assert load_policy_file(run / "policy.pt")[1]["ship_actor"] == "target"

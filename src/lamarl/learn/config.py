@@ -177,6 +177,12 @@ class TrainConfig(BaseModel):
         paper=False,
         authors=False,
     )
+    ship_actor: Literal["online", "target"] = Field(
+        "online",
+        description="the actor that the periodic evaluation scores, keep_best keeps and the policy files hold: "
+        "online (the one the updates train) | target (its soft-updated copy, an average of the last ~1/tau "
+        "updates' actors, which the critic's targets use)",
+    )
     best_max_pairs: float = Field(
         0.01,
         ge=0,

@@ -60,13 +60,14 @@ class TrainingInterrupted(TrainingError):
     exit_code = 130
 
 
-def _join(worker: threading.Thread | None) -> None:
-    """Wait for the update thread, even through Ctrl-C (raised once it is done), so that no checkpoint is
-    written while it changes the networks."""
+def _wait(finished: threading.Event) -> None:
+    """Wait for the update thread to finish, even through Ctrl-C (raised once it has), so that no checkpoint
+    is written while it changes the networks. An event, not ``Thread.join``: a join interrupted by Ctrl-C
+    may report a running thread as stopped (CPython issue 90882)."""
     interrupted = False
-    while worker is not None and worker.is_alive():
+    while not finished.is_set():
         try:
-            worker.join()
+            finished.wait()
         except KeyboardInterrupt:
             interrupted = True
     if interrupted:
@@ -261,8 +262,8 @@ class Trainer:
             )
             if staged is None:
                 self.buffer.push(*rows)
-            else:
-                staged.append(rows)
+            else:  # kept until the updates are done: a copy of the reward, which a bundle might reuse
+                staged.append(rows[:3] + (rows[3].clone(),) + rows[4:])
             total_reward += float(reward.mean())
             obs = next_obs
             self.timing["functions"] += (t1 - t0) + (t4 - t3)
@@ -311,11 +312,13 @@ class Trainer:
         self.timing["updates"] += time.perf_counter() - t0
         return out
 
-    def _checked(self, losses: dict) -> dict:
+    def _checked(self, losses: dict, first_episode: int) -> dict:
+        """The losses of the updates of the rollout from ``first_episode``; a NaN one stops the run."""
         for k, v in losses.items():
             if not math.isfinite(v):
                 raise _Stopped(
-                    f"loss {k} became {v} at episode {self.episode}; stopped, checkpoint saved in {self.run_dir}"
+                    f"loss {k} became {v} in the updates after the rollout of episode {first_episode}; stopped, "
+                    f"checkpoint saved in {self.run_dir}"
                 )
         return losses
 
@@ -326,38 +329,51 @@ class Trainer:
         if self.cfg.overlap_updates:
             return self._overlapped_iteration()
         rollout = self._guarded_rollout()
-        return rollout, self._checked(self.train_steps(self.episode))
+        return rollout, self._checked(self.train_steps(self.episode), self.episode)
 
     def _overlapped_iteration(self) -> tuple[dict, dict]:
         """``overlap_updates``: this rollout on this thread, acting with the actor as it is now, while the
-        previous rollout's updates run on another; then this rollout's rows go into the buffer. The last
-        rollout of the run also gets its updates, so a run makes as many as without overlap."""
+        previous rollout's updates run on another; then this rollout's rows go into the buffer. Before an
+        evaluation, a checkpoint or the end of the run, this rollout's updates run too: what is evaluated,
+        saved or shipped has had every update, and a resume loses none (the buffer is not in checkpoints)."""
         self.acting_actor.load_state_dict(self.learner.actor.state_dict())
-        pending, staged, done = self.pending_updates, [], {}
-        worker = None
-        if pending is not None:
-            worker = threading.Thread(target=lambda: done.update(losses=self._caught(pending)), daemon=True)
-            worker.start()
+        pending, staged, done, finished = self.pending_updates, [], {}, threading.Event()
+        if pending is None:
+            finished.set()
+        else:
+            threading.Thread(target=self._updates_beside, args=(pending, done, finished), daemon=True).start()
         try:
             rollout = self._guarded_rollout(staged)
-        finally:
-            _join(worker)
-        losses = self._checked(self._result(done.get("losses", {})))
+        except BaseException:
+            _wait(finished)
+            self.pending_updates = None
+            if isinstance(done.get("losses"), BaseException):
+                self.log.event(f"the updates beside the failed rollout failed too: {done['losses']!r}")
+            raise
+        _wait(finished)
+        self.pending_updates = None
+        losses = self._checked(self._result(done.get("losses", {})), pending)
         for rows in staged:
             self.buffer.push(*rows)
         self.pending_updates = self.episode
-        if self.episode + self.cfg.envs >= self.cfg.episodes:  # the last rollout: its updates too
-            last = self._checked(self.train_steps(self.episode))
+        if self._boundary_after_this_rollout():
+            losses = _mean_losses(losses, self._checked(self.train_steps(self.episode), self.episode))
             self.pending_updates = None
-            losses = _mean_losses(losses, last)
         return rollout, losses
 
-    def _caught(self, first_episode: int) -> dict | BaseException:
-        """train_steps on the worker thread: its exception, if any, is returned for the main thread to raise."""
+    def _boundary_after_this_rollout(self) -> bool:
+        """An evaluation, a checkpoint or the end of the run follows the rollout now finishing."""
+        before, after, cfg = self.episode, self.episode + self.cfg.envs, self.cfg
+        return after >= cfg.episodes or any(after // k > before // k for k in (cfg.eval_every, cfg.checkpoint_every))
+
+    def _updates_beside(self, first_episode: int, done: dict, finished: threading.Event) -> None:
+        """train_steps on the worker thread; its exception, if any, is kept for the main thread to raise."""
         try:
-            return self.train_steps(first_episode)
+            done["losses"] = self.train_steps(first_episode)
         except BaseException as exc:  # re-raised on the main thread by _result
-            return exc
+            done["losses"] = exc
+        finally:
+            finished.set()
 
     @staticmethod
     def _result(value: dict | BaseException) -> dict:
@@ -416,7 +432,7 @@ class Trainer:
         from lamarl.evaluate import evaluate_shapes
 
         t0 = time.perf_counter()
-        controller = ActorController(self.learner.actor)
+        controller = ActorController(self.shipped_actor)
         eval_cfg = self.cfg.task.model_copy(update={"max_steps": None})
         results, _ = evaluate_shapes(
             lambda task: controller,
@@ -440,6 +456,11 @@ class Trainer:
         out["mean/pairs_last_100"] = sum(r.collisions_per_step_last_100 for r in results) / len(results)
         return out
 
+    @property
+    def shipped_actor(self) -> torch.nn.Module:
+        """The actor that is evaluated and saved (``ship_actor``): the online one or its target copy."""
+        return self.learner.target_actor if self.cfg.ship_actor == "target" else self.learner.actor
+
     def _eligible(self, row: dict) -> bool:
         """keep_best considers an evaluation with at most best_max_pairs late collisions (a NaN never)."""
         pairs, m1 = row["mean/pairs_last_100"], row["mean/m1"]
@@ -452,7 +473,7 @@ class Trainer:
             return
         if self.best is not None and row["mean/m1"] <= self.best["mean/m1"]:
             return
-        actor = {k: v.detach().clone() for k, v in self.learner.actor.state_dict().items()}
+        actor = {k: v.detach().clone() for k, v in self.shipped_actor.state_dict().items()}
         # provenance now: after a resume the command and commit that trained this actor are still the header's
         self.best = {**{k: row[k] for k in BEST_KEYS}, "actor": actor, "provenance": provenance()}
         self._save_policy("policy_best.pt", self.best)
@@ -562,7 +583,7 @@ class Trainer:
     def _save_policy(self, name: str, best: dict | None = None) -> None:
         """The actor as a policy file: the present one, or (``best``) that of the best periodic evaluation."""
         cfg = self.cfg
-        actor = self.learner.actor
+        actor = self.shipped_actor
         if best is not None:
             actor = copy.deepcopy(actor)
             actor.load_state_dict(best["actor"])
@@ -584,6 +605,7 @@ class Trainer:
                 "method": cfg.method,
                 "functions": cfg.functions,
                 "preset": cfg.preset,
+                "ship_actor": cfg.ship_actor,
                 "episodes": best["episode"] if best is not None else self.episode,
                 **selection,
                 "seed": cfg.seed,
