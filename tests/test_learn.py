@@ -155,7 +155,7 @@ def test_observation_normalisation_divides_by_physical_ranges_and_travels_in_the
     plain = torch.nn.Sequential(*actor.net)  # the same weights without the division
     x = obs.reshape(-1, task_cfg.obs_dim)
     torch.testing.assert_close(actor(x), torch.tanh(plain(x / ranges)))
-    torch.testing.assert_close(trainer.learner.actor(x), actor(x))
+    torch.testing.assert_close(trainer.shipped_actor(x), actor(x))
     q = trainer.learner.critic
     torch.testing.assert_close(q(x, actor(x)), q.net(torch.cat([x / ranges, actor(x)], -1)).squeeze(-1))
     Trainer(tiny(obs_norm=False), tmp_path / "d").run()  # the paper's and the authors' raw observation
@@ -256,7 +256,9 @@ def test_overlapped_updates_stop_cleanly_on_a_nan_reward_and_a_failing_update(tm
 
 
 def test_overlapped_updates_run_before_evaluations_and_checkpoints_and_resume_loses_none(tmp_path):
-    cfg = tiny(episodes=8, overlap_updates=True, eval_every=4, checkpoint_every=4, keep_policies=True)
+    cfg = tiny(
+        episodes=8, overlap_updates=True, eval_every=4, checkpoint_every=4, keep_policies=True, ship_actor="online"
+    )
     whole = Trainer(cfg, tmp_path / "whole")
     whole.run()
     first = Trainer(cfg.model_copy(update={"episodes": 4}), tmp_path / "cut")
@@ -479,9 +481,11 @@ def test_presets_are_the_documented_values_and_explicit_fields_win():
     assert official["gamma"] == 0.95 and paper["gamma"] == 0.99 and official["obs_layout"] == "official"
     assert (official["epsilon"], paper["epsilon"]) == (0.1, 0.6)
     # tuned = the authors' code + a ~17x prior weight + the functions' 1.3 r_avoid safety margin + the paper's
-    # exploration rate + normalised observations + 1000 episodes, shipping the best periodic evaluation's actor
+    # exploration rate + normalised observations + 1000 episodes, shipping the best periodic evaluation's
+    # target actor
     changed = {k for k in tuned if tuned[k] != official.get(k)}
-    assert changed == {"alpha", "function_margin", "epsilon", "obs_norm", "episodes", "keep_best"}
+    assert changed == {"alpha", "function_margin", "epsilon", "obs_norm", "episodes", "keep_best", "ship_actor"}
+    assert (tuned["ship_actor"], official["ship_actor"], paper["ship_actor"]) == ("target", "online", "online")
     assert tuned["function_margin"] == 1.3 and tuned["obs_norm"] and tuned["episodes"] == 1000
     assert (tuned["alpha"], tuned["epsilon"]) == (0.25, paper["epsilon"])
     cfg = TrainConfig(preset="paper", gamma=0.9)

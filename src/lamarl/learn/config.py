@@ -177,11 +177,13 @@ class TrainConfig(BaseModel):
         paper=False,
         authors=False,
     )
-    ship_actor: Literal["online", "target"] = Field(
-        "online",
-        description="the actor that the periodic evaluation scores, keep_best keeps and the policy files hold: "
-        "online (the one the updates train) | target (its soft-updated copy, an average of the last ~1/tau "
-        "updates' actors, which the critic's targets use)",
+    ship_actor: Literal["online", "target"] = setting(
+        "target",
+        "the actor that the periodic evaluation scores, keep_best keeps and the policy files hold: online (the one "
+        "the updates train) | target (its soft-updated copy, an average over the last ~1/tau updates, which the "
+        "critic's targets use; tuned: it collides less once assembled, docs/study_collisions.md round 13)",
+        paper="online",
+        authors="online",
     )
     best_max_pairs: float = Field(
         0.01,
