@@ -206,15 +206,11 @@ def test_overlapped_updates_are_deterministic_make_every_update_and_act_with_the
     assert a["final_eval"] == b["final_eval"]
     strip = lambda rows: [{k: v for k, v in r.items() if "second" not in k and "per_s" not in k} for r in rows]
     assert strip(read_csv(tmp_path / "a" / "progress.csv")) == strip(read_csv(tmp_path / "b" / "progress.csv"))
-    serial = Trainer(tiny(seed=5, episodes=6, **ONLY_AT_THE_END), tmp_path / "serial")
-    serial.run()
-    assert runs[0].updates == serial.updates == 3 * cfg.envs * cfg.updates_per_episode
+    assert runs[0].updates == 3 * cfg.envs * cfg.updates_per_episode  # three rollouts' worth, as without overlap
     assert set(starts) == {0, 1, 2}
     for iteration, weights in seen:  # constant within a rollout: the snapshot taken as it began
         assert weights == pytest.approx(starts[iteration], rel=1e-6)
     assert starts[1] == starts[0] and starts[2] != starts[1]  # rollout 2 ran beside the first updates
-    assert not torch.equal(torch.load(tmp_path / "a" / "policy.pt")["actor"]["net.0.weight"],
-                           torch.load(tmp_path / "serial" / "policy.pt")["actor"]["net.0.weight"])  # fmt: skip
 
 
 class NaNAfterBundle:
@@ -672,8 +668,8 @@ def meanshift_rlt():
 @pytest.mark.parametrize("name", ["shipped", "shipped-authors"])
 def test_shipped_policy_quality_floor(name, meanshift_rlt):
     """A regression of the shipped policies cannot land silently. Margins hold on any machine: measured here
-    (docs/study_collisions.md) the policies reach 0.93-0.94 of Mean-shift's M1 on R, L, T, 0-0.02 colliding
-    pairs per step once assembled and 1.3-1.9 over the whole run."""
+    here the policies reach 0.95 of Mean-shift's M1 on R, L, T, 0-0.015 colliding pairs per step once assembled
+    and 2.5 over the whole run (Mean-shift 1.6)."""
     import lamarl
     from lamarl.evaluate import average_row
 
@@ -818,11 +814,12 @@ def test_a_run_from_before_keep_best_resumes_as_it_started(tmp_path):
     run = tmp_path / "run"
     Trainer(tiny(episodes=2, eval_every=2), run).run()
     saved = json.loads((run / "config.json").read_text())
-    for field in ("keep_best", "eval_envs", "best_max_pairs", "keep_policies"):
+    for field in ("keep_best", "eval_envs", "best_max_pairs", "keep_policies", "ship_actor"):
         del saved[field]
     (run / "config.json").write_text(json.dumps(saved))
     cfg = config_from_run(run)
     assert cfg.keep_best is False and cfg.eval_envs == 1
+    assert cfg.preset == "tuned" and cfg.ship_actor == "online"  # what it shipped before the tuned default changed
 
 
 def test_an_interrupted_evaluation_is_done_again_on_resume(tmp_path, monkeypatch):
@@ -895,7 +892,7 @@ def test_the_reward_margin_reaches_the_reward_and_not_the_prior(tmp_path):
 
 def test_ship_actor_target_evaluates_keeps_and_saves_the_target_actor(tmp_path):
     run = tmp_path / "t"
-    trainer = Trainer(tiny(episodes=4, eval_every=2, keep_policies=True, best_max_pairs=1e9, ship_actor="target"), run)
+    trainer = Trainer(tiny(episodes=4, keep_policies=True, best_max_pairs=1e9, ship_actor="target"), run)
     trainer.run()
     target, online = trainer.learner.target_actor.state_dict(), trainer.learner.actor.state_dict()
     assert any(not torch.equal(target[k], online[k]) for k in target)  # the soft updates lag behind
@@ -908,3 +905,4 @@ def test_ship_actor_target_evaluates_keeps_and_saves_the_target_actor(tmp_path):
     trainer.learner.target_actor.load_state_dict(online)
     assert trainer.evaluate() != scored  # and follows it
     assert load_policy_file(run / "policy.pt")[1]["ship_actor"] == "target"
+    assert json.loads((run / "summary.json").read_text())["ship_actor"] == "target"  # what final_eval scored

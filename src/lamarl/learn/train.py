@@ -626,12 +626,13 @@ class Trainer:
             "timing_seconds": self.timing,
             "final_eval": self.last_eval,
             "policy": "best" if self.best is not None else "last",
+            "ship_actor": self.cfg.ship_actor,
             "best_eval": {k: self.best[k] for k in BEST_KEYS} if self.best is not None else None,
         }
 
 
 #: fields added after runs were first written, with the value that reproduces those runs
-_LEGACY = {"keep_best": False, "eval_envs": 1}
+_LEGACY = {"keep_best": False, "eval_envs": 1, "ship_actor": "online"}
 
 
 def config_from_run(run_dir: Path) -> TrainConfig:
