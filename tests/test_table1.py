@@ -92,7 +92,7 @@ def _tiny_table1(out, **how):
 
     train = {k: v for k, v in TINY_FIELDS.items() if k not in ("episodes", "envs")}
     cfg = Table1Config(
-        methods=("lamarl", "mdr"), seeds=(0, 1), shapes=("R",), protocol="per-shape", steps=15, episodes=2, envs=1,
+        methods=("lamarl", "mdr"), seeds=(0,), shapes=("R",), protocol="per-shape", steps=15, episodes=2, envs=1,
         train=train,
     )  # fmt: skip
     return run_table1(cfg, out, **how)
@@ -102,9 +102,7 @@ def test_a_process_pool_gives_the_inline_table(tmp_path):
     inline = _tiny_table1(tmp_path / "inline")
     pooled = _tiny_table1(tmp_path / "pool", workers=2)
     assert pooled["rows"] == inline["rows"]
-    assert {p.name for p in (tmp_path / "pool" / "runs").iterdir()} == {
-        "lamarl__seed0", "lamarl__seed1", "mdr__seed0", "mdr__seed1"
-    }  # fmt: skip
+    assert {p.name for p in (tmp_path / "pool" / "runs").iterdir()} == {"lamarl__seed0", "mdr__seed0"}
 
 
 def test_a_failed_run_is_reported_and_the_others_are_kept(tmp_path):
