@@ -272,24 +272,44 @@ def test_ctrl_c_while_the_updates_run_waits_for_them_before_the_checkpoint(tmp_p
     import threading
 
     trainer = Trainer(tiny(episodes=6, overlap_updates=True, **ONLY_AT_THE_END), tmp_path / "c")
-    update, rollout = trainer.learner.update, trainer._guarded_rollout
+    update, calls = trainer.learner.update, []
 
-    def slow_update(batch):
-        time.sleep(0.15)
+    def update_with_ctrl_c(batch):
+        calls.append(threading.current_thread() is threading.main_thread())
+        if len(calls) == 2:  # the first rollout's updates, on the worker, beside the second rollout
+            assert not calls[-1]
+            signal.raise_signal(signal.SIGINT)  # the main thread meets it in the rollout or in the wait
+            time.sleep(0.3)  # and the update is still running when it does
         return update(batch)
 
-    def rollout_then_ctrl_c(staged=None):
-        out = rollout(staged)
-        if trainer.iteration == 1:  # the second rollout is done; its neighbour's updates are still running
-            threading.Timer(0.1, signal.raise_signal, (signal.SIGINT,)).start()
-        return out
-
-    trainer.learner.update, trainer._guarded_rollout = slow_update, rollout_then_ctrl_c
+    trainer.learner.update = update_with_ctrl_c
     with pytest.raises(TrainingError, match="interrupted at episode 2"):
         trainer.run()
     assert threading.active_count() == 1  # no update thread outlived the run
     state = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=False)
     assert state["updates"] == trainer.updates == 4  # every update of the first rollout, none cut
+
+
+def test_ctrl_c_right_after_the_update_thread_starts_still_waits_for_it(tmp_path):
+    import threading
+
+    trainer = Trainer(tiny(episodes=6, overlap_updates=True, **ONLY_AT_THE_END), tmp_path / "c")
+    update, start = trainer.learner.update, trainer._start_updates
+
+    def slow_update(batch):
+        time.sleep(0.1)
+        return update(batch)
+
+    def start_then_ctrl_c(*args):  # Ctrl-C outside the rollout and outside the wait
+        start(*args)
+        raise KeyboardInterrupt
+
+    trainer.learner.update, trainer._start_updates = slow_update, start_then_ctrl_c
+    with pytest.raises(TrainingError, match="interrupted at episode 2"):
+        trainer.run()
+    assert threading.active_count() == 1
+    state = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=False)
+    assert state["updates"] == trainer.updates == 4
 
 
 def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):

@@ -60,18 +60,20 @@ class TrainingInterrupted(TrainingError):
     exit_code = 130
 
 
-def _wait(finished: threading.Event) -> None:
-    """Wait for the update thread to finish, even through Ctrl-C (raised once it has), so that no checkpoint
-    is written while it changes the networks. An event, not ``Thread.join``: a join interrupted by Ctrl-C
-    may report a running thread as stopped (CPython issue 90882)."""
+def _wait(worker: threading.Thread | None, finished: threading.Event) -> bool:
+    """Wait for the update thread to finish, even through Ctrl-C, so that no checkpoint is written while it
+    changes the networks; returns whether Ctrl-C came meanwhile. An event first, not ``Thread.join``: a join
+    interrupted by Ctrl-C may report a running thread as stopped (CPython issue 90882). The join after it
+    only lets the finished thread exit."""
     interrupted = False
-    while not finished.is_set():
+    while not finished.is_set() or (worker is not None and worker.is_alive()):
         try:
             finished.wait()
+            if worker is not None:
+                worker.join()
         except KeyboardInterrupt:
             interrupted = True
-    if interrupted:
-        raise KeyboardInterrupt
+    return interrupted
 
 
 def _mean_losses(a: dict, b: dict) -> dict:
@@ -137,6 +139,8 @@ class Trainer:
             self.acting_actor = copy.deepcopy(self.learner.actor).requires_grad_(False)
         #: overlap_updates: the first episode of the rollout in the buffer whose updates have not run yet
         self.pending_updates: int | None = None
+        #: overlap_updates: the update thread running beside the rollout and its finished event, or None
+        self._beside: tuple[threading.Thread, threading.Event] | None = None
         self.experts = self.discriminator = None
         if cfg.experts:
             self._build_discriminator()
@@ -178,9 +182,11 @@ class Trainer:
                     if self.progress:
                         self.progress(self.episode, cfg.episodes, {**row, **self.last_eval})
             except _Stopped as stop:
+                self._join_updates()
                 self.save_checkpoint()
                 raise TrainingError(str(stop)) from None
             except KeyboardInterrupt:
+                self._join_updates()
                 self.save_checkpoint()
                 self.log.event(f"interrupted at episode {self.episode}; checkpoint saved")
                 raise TrainingInterrupted(
@@ -337,21 +343,18 @@ class Trainer:
         evaluation, a checkpoint or the end of the run, this rollout's updates run too: what is evaluated,
         saved or shipped has had every update, and a resume loses none (the buffer is not in checkpoints)."""
         self.acting_actor.load_state_dict(self.learner.actor.state_dict())
-        pending, staged, done, finished = self.pending_updates, [], {}, threading.Event()
-        if pending is None:
-            finished.set()
-        else:
-            threading.Thread(target=self._updates_beside, args=(pending, done, finished), daemon=True).start()
+        pending, staged, done = self.pending_updates, [], {}
+        if pending is not None:
+            self._start_updates(pending, done)
         try:
             rollout = self._guarded_rollout(staged)
         except BaseException:
-            _wait(finished)
-            self.pending_updates = None
+            self._join_updates()
             if isinstance(done.get("losses"), BaseException):
                 self.log.event(f"the updates beside the failed rollout failed too: {done['losses']!r}")
             raise
-        _wait(finished)
-        self.pending_updates = None
+        if self._join_updates():
+            raise KeyboardInterrupt
         losses = self._checked(self._result(done.get("losses", {})), pending)
         for rows in staged:
             self.buffer.push(*rows)
@@ -365,6 +368,28 @@ class Trainer:
         """An evaluation, a checkpoint or the end of the run follows the rollout now finishing."""
         before, after, cfg = self.episode, self.episode + self.cfg.envs, self.cfg
         return after >= cfg.episodes or any(after // k > before // k for k in (cfg.eval_every, cfg.checkpoint_every))
+
+    def _start_updates(self, first_episode: int, done: dict) -> None:
+        """train_steps(first_episode) on a worker thread; :meth:`_join_updates` waits for it."""
+        finished = threading.Event()
+        worker = threading.Thread(target=self._updates_beside, args=(first_episode, done, finished), daemon=True)
+        self._beside = (worker, finished)  # before the start: whatever interrupts from here on waits for it
+        try:
+            worker.start()
+        except BaseException:
+            if worker.ident is None:  # it never ran
+                self._beside = None
+            raise
+
+    def _join_updates(self) -> bool:
+        """Wait for the updates beside the rollout, if any run; whether Ctrl-C came meanwhile. The run's
+        failure and Ctrl-C paths call it too, so that no checkpoint is written beside a running update,
+        wherever the interrupt landed."""
+        if self._beside is None:
+            return False
+        interrupted = _wait(*self._beside)
+        self._beside = self.pending_updates = None
+        return interrupted
 
     def _updates_beside(self, first_episode: int, done: dict, finished: threading.Event) -> None:
         """train_steps on the worker thread; its exception, if any, is kept for the main thread to raise."""
