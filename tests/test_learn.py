@@ -353,6 +353,8 @@ def test_kill_and_resume_finishes_all_episodes(tmp_path):
         "100",
         "--seed",
         "3",
+        "--set",
+        "eval_steps=5",  # the final evaluation is not what this test checks
         "--out",
         str(run),
         "--json",
