@@ -130,7 +130,7 @@ def _list_set(mask, out):
 @_jit
 def _decide(
     pos, cells, valid, l_cell, t_avoid, t_sense, c_inside, official, keys, target, inside, occupied, obs_ids, free_ids,
-    obs_xy, free_xy,
+    obs_mask, free_mask, obs_xy, free_xy,
 ):  # fmt: skip
     """Every decision of dense sensing from squared distances, never stored for more than a robot: a distance
     below a threshold is a square below :func:`squared_threshold`. The first pass finds each robot's nearest
@@ -173,37 +173,43 @@ def _decide(
                 n_listed += unoccupied or outside
             _list_cells(
                 listed, n_listed, free, n_free, official, keys, cells, e, score,
-                obs_ids[e, n], free_ids[e, n], obs_xy[e, n], free_xy[e, n],
+                obs_ids[e, n], free_ids[e, n], obs_mask[e, n], free_mask[e, n], obs_xy[e, n], free_xy[e, n],
             )  # fmt: skip
 
 
 @_jit
-def _evenly_spaced(sel, k, out):
-    """The authors' pick into ``out`` [m]: all k candidates in order, or ranks round(j (k-1)/(m-1)) of them
-    when k > m, in float32 with round-half-even, as torch.round computes them."""
+def _evenly_spaced(sel, k, out, mask):
+    """The authors' pick into ``out`` [m] (and ``mask``, where it is set): all k candidates in order, or ranks
+    round(j (k-1)/(m-1)) of them when k > m, in float32 with round-half-even, as torch.round computes them."""
     m = out.shape[0]
     if k > m:
         step = (_f32(k) - _f32(1.0)) / _f32(max(m - 1, 1))
         for j in range(m):
             out[j] = sel[min(int(np.rint(_f32(j) * step)), k - 1)]  # the rank is <= k - 1 by construction
+            mask[j] = True
     else:
         for j in range(m):
             out[j] = sel[j] if j < k else -1
+            mask[j] = j < k
 
 
 @_jit
-def _list_cells(listed, n_listed, free, n_free, official, keys, cells, e, score, obs_row, free_row, obs_xy, free_xy):
+def _list_cells(
+    listed, n_listed, free, n_free, official, keys, cells, e, score, obs_row, free_row, obs_mask, free_mask, obs_xy,
+    free_xy,
+):  # fmt: skip
     """A robot's listed cells from its candidates (ascending cell ids): the authors' evenly spaced pick of
-    ``listed`` and ``free``, or the paper's m free cells of highest random score, highest first; and their
-    positions (0 where padded), which the task would otherwise gather."""
+    ``listed`` and ``free``, or the paper's m free cells of highest random score, highest first; their masks,
+    and their positions (0 where padded), which the task would otherwise compute from the ids."""
     if official:
-        _evenly_spaced(listed, n_listed, obs_row)
-        _evenly_spaced(free, n_free, free_row)
+        _evenly_spaced(listed, n_listed, obs_row, obs_mask)
+        _evenly_spaced(free, n_free, free_row, free_mask)
         _positions(cells, e, free_row, free_xy)
     else:
         _by_key_descending(free, n_free, keys, e, score)
         for j in range(obs_row.shape[0]):
             obs_row[j] = free[score[j]] if j < n_free else -1
+            obs_mask[j] = j < n_free
     _positions(cells, e, obs_row, obs_xy)
 
 
@@ -280,6 +286,20 @@ def _keys(keys: torch.Tensor | None) -> np.ndarray:
     return keys.detach().contiguous().numpy() if keys is not None else np.zeros((1, 1), np.int64)
 
 
+def _lists(E: int, N: int, m: int, official: bool) -> tuple[torch.Tensor, ...]:
+    """The kernels' outputs for the listed cells: obs and free ids, masks and positions; the paper layout lists
+    the free cells, so its free outputs are the obs ones."""
+    obs_ids = torch.empty(E, N, m, dtype=torch.long)
+    obs_mask = torch.empty(E, N, m, dtype=torch.bool)
+    obs_xy = torch.empty(E, N, m, 2, dtype=torch.float32)
+    if not official:
+        return obs_ids, obs_ids, obs_mask, obs_mask, obs_xy, obs_xy
+    free_ids = torch.empty(E, N, m, dtype=torch.long)
+    free_mask = torch.empty(E, N, m, dtype=torch.bool)
+    free_xy = torch.empty(E, N, m, 2, dtype=torch.float32)
+    return obs_ids, free_ids, obs_mask, free_mask, obs_xy, free_xy
+
+
 def sense_kernel(
     pos: torch.Tensor,
     cells: torch.Tensor,
@@ -298,20 +318,15 @@ def sense_kernel(
     target = torch.empty(E, N, dtype=torch.long)
     inside = torch.empty(E, N, dtype=torch.bool)
     occupied = torch.empty(E, C, dtype=torch.bool)
-    obs_ids = torch.empty(E, N, m, dtype=torch.long)
     official = rule.layout == "official"
-    free_ids = torch.empty(E, N, m, dtype=torch.long) if official else obs_ids
-    obs_xy = torch.empty(E, N, m, 2, dtype=torch.float32)
-    free_xy = torch.empty(E, N, m, 2, dtype=torch.float32) if official else obs_xy
+    obs_ids, free_ids, obs_mask, free_mask, obs_xy, free_xy = _lists(E, N, m, official)
     _decide(
         pos_np, cells_np, valid, as_np(l_cell), squared_threshold(rule.r_avoid), squared_threshold(rule.r_sense),
         _f32(math.sqrt(2.0) / 2.0), official, _keys(keys),
-        target.numpy(), inside.numpy(), occupied.numpy(), obs_ids.numpy(), free_ids.numpy(), obs_xy.numpy(),
-        free_xy.numpy(),
+        target.numpy(), inside.numpy(), occupied.numpy(), obs_ids.numpy(), free_ids.numpy(), obs_mask.numpy(),
+        free_mask.numpy(), obs_xy.numpy(), free_xy.numpy(),
     )  # fmt: skip
     ids = torch.where(cell_valid, torch.arange(C), -1).unsqueeze(1).expand(E, N, C)  # a view, as sense_dense's
-    obs_mask = obs_ids >= 0
-    free_mask = free_ids >= 0 if official else obs_mask
     distances = DenseDistances(pos_np.copy(), cells_np.copy(), valid.copy())  # the caller may change its own
     return CellSensing(
         target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, distances, obs_xy, free_xy
@@ -406,7 +421,7 @@ def _boundary_distances(far, pos, cells, shape_index, boundary_ids, out):
 def _window_decide(
     d, ids, centre, offsets, occupy_slots, shape_index, cells, cell_flat, cell_valid, boundary_ids, l_cell, r_avoid,
     r_sense, c_inside, official, keys, near_d, target, far, far_d, occ_grid, inside, occupied, obs_ids, free_ids,
-    obs_xy, free_xy,
+    obs_mask, free_mask, obs_xy, free_xy,
 ):  # fmt: skip
     """Boundary nearest cells for the far robots, inside, occupancy (scattered from each robot's occupancy
     slots onto the env's lattice ``occ_grid``) and the listed cells, from the window distances ``d``."""
@@ -450,7 +465,7 @@ def _window_decide(
                         n_listed += 1
             _list_cells(
                 listed, n_listed, free, n_free, official, keys, cells, e, score,
-                obs_ids[e, n], free_ids[e, n], obs_xy[e, n], free_xy[e, n],
+                obs_ids[e, n], free_ids[e, n], obs_mask[e, n], free_mask[e, n], obs_xy[e, n], free_xy[e, n],
             )  # fmt: skip
 
 
@@ -492,20 +507,15 @@ def sense_grid_kernel(
     _boundary_distances(far.numpy(), pos_np, cells_np, shape_np, boundary_np, far_d.numpy())
     inside = torch.empty(E, N, dtype=torch.bool)
     occupied = torch.empty(E, C, dtype=torch.bool)
-    obs_ids = torch.empty(E, N, m, dtype=torch.long)
     official = rule.layout == "official"
-    free_ids = torch.empty(E, N, m, dtype=torch.long) if official else obs_ids
-    obs_xy = torch.empty(E, N, m, 2, dtype=torch.float32)
-    free_xy = torch.empty(E, N, m, 2, dtype=torch.float32) if official else obs_xy
+    obs_ids, free_ids, obs_mask, free_mask, obs_xy, free_xy = _lists(E, N, m, official)
     _window_decide(
         d.numpy(), ids.numpy(), centre_np, offsets_np, as_np(lattice.occupy_slots), shape_np, cells_np,
         as_np(lattice.cell_flat), as_np(cell_valid), boundary_np, as_np(l_cell), f32(rule.r_avoid),
         f32(rule.r_sense), f32(math.sqrt(2.0) / 2.0), official, _keys(keys), near_d.numpy(), target.numpy(),
         far.numpy(), far_d.numpy(), np.zeros(grid_world.shape[1], np.bool_), inside.numpy(), occupied.numpy(),
-        obs_ids.numpy(), free_ids.numpy(), obs_xy.numpy(), free_xy.numpy(),
+        obs_ids.numpy(), free_ids.numpy(), obs_mask.numpy(), free_mask.numpy(), obs_xy.numpy(), free_xy.numpy(),
     )  # fmt: skip
-    obs_mask = obs_ids >= 0
-    free_mask = free_ids >= 0 if official else obs_mask
     return CellSensing(
         target, inside, occupied, obs_ids, obs_mask, free_ids, free_mask, ids, Computed(d), obs_xy, free_xy
     )
