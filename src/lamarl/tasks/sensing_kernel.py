@@ -186,11 +186,12 @@ def _evenly_spaced(sel, k, out, mask):
         step = (_f32(k) - _f32(1.0)) / _f32(max(m - 1, 1))
         for j in range(m):
             out[j] = sel[min(int(np.rint(_f32(j) * step)), k - 1)]  # the rank is <= k - 1 by construction
-            mask[j] = True
+        mask[:] = True
     else:
         for j in range(m):
             out[j] = sel[j] if j < k else -1
-            mask[j] = j < k
+        mask[:k] = True
+        mask[k:] = False
 
 
 @_jit
@@ -209,7 +210,9 @@ def _list_cells(
         _by_key_descending(free, n_free, keys, e, score)
         for j in range(obs_row.shape[0]):
             obs_row[j] = free[score[j]] if j < n_free else -1
-            obs_mask[j] = j < n_free
+        k = min(n_free, obs_row.shape[0])
+        obs_mask[:k] = True
+        obs_mask[k:] = False
     _positions(cells, e, obs_row, obs_xy)
 
 
