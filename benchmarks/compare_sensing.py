@@ -1,8 +1,9 @@
 """This tree's compiled dense sensing against another tree's, in one process (run on demand).
 
 Whole ``task.step`` medians on a shared machine vary by more than a kernel change saves, so this loads the
-other tree's ``lamarl/tasks/sensing_kernel.py`` beside this one's, checks that both give the same tensors, and
-alternates calls on the same state: the noise then hits both alike.
+other tree's ``lamarl/tasks/sensing_kernel.py`` beside this one's, checks that both give the same tensors (the
+listed cells' positions included), and alternates calls on the same state, each first in every other round: the
+noise then hits both alike. Run it with this tree as the other one too, to see the spread that noise alone gives.
 
 Usage::
 
@@ -60,13 +61,16 @@ def main(argv: list[str] | None = None) -> None:
         rule = SensingRule(r_avoid=cfg.r_avoid, r_sense=cfg.r_sense, layout=cfg.obs_layout, n_hc=cfg.n_hc)
         keys = random_keys(task.generator, E, task.cells.shape[1], task.device) if layout == "paper" else None
         call = (task.pos, task.cells, task.cell_valid, task.l_cell, rule, keys)
-        mine, theirs = this_tree.sense_kernel(*call).tensors(), other.sense_kernel(*call).tensors()
+        mine, theirs = this_tree.sense_kernel(*call), other.sense_kernel(*call)
+        outputs = lambda c: {**c.tensors(), "obs_xy": c.obs_xy, "free_xy": c.free_xy}
+        mine, theirs = outputs(mine), outputs(theirs)
         differ = [k for k in mine if not torch.equal(mine[k], theirs[k])]
         if differ:
             raise SystemExit(f"compare_sensing: the trees differ on {layout}: {', '.join(differ)}")
         times = {"other": [], "this": []}
-        for _ in range(args.rounds):
-            for name, module in (("other", other), ("this", this_tree)):
+        pair = [("other", other), ("this", this_tree)]
+        for r in range(args.rounds):
+            for name, module in pair if r % 2 == 0 else pair[::-1]:  # neither always runs first
                 t0 = time.perf_counter()
                 module.sense_kernel(*call)
                 times[name].append(time.perf_counter() - t0)

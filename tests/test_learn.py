@@ -268,7 +268,48 @@ def test_overlapped_updates_run_before_evaluations_and_checkpoints_and_resume_lo
     assert all(torch.equal(v, state["learner"]["actor"][k]) for k, v in kept.state_dict().items())
 
 
-def test_ctrl_c_while_the_updates_run_waits_for_them_before_the_checkpoint(tmp_path):
+@pytest.fixture
+def ctrl_c_raises():
+    """Python's own SIGINT handler for the test: a background job (``nohup pytest &``) starts with SIGINT
+    ignored, and Python then keeps it ignored."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_is_held_through_a_block_and_then_delivered_or_dropped(ctrl_c_raises):
+    from lamarl.learn.train import _ctrl_c_held
+
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with _ctrl_c_held(deliver=True):
+            signal.raise_signal(signal.SIGINT)
+            reached.append("the end of the block")
+        for _ in range(100):  # delivered at the next check of pending signals
+            time.sleep(0.001)
+    assert reached == ["the end of the block"]
+    with _ctrl_c_held(deliver=False):
+        signal.raise_signal(signal.SIGINT)
+    time.sleep(0.01)  # dropped: nothing is raised
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_ctrl_c_between_two_overlapped_iterations_runs_the_pending_updates_before_the_checkpoint(
+    tmp_path, ctrl_c_raises
+):
+    trainer = Trainer(tiny(episodes=6, overlap_updates=True, **ONLY_AT_THE_END), tmp_path / "c")
+
+    def ctrl_c_after_the_first_rollout(episode, total, row):
+        raise KeyboardInterrupt  # its rows are in the buffer, their updates were to run beside the next one
+
+    trainer.progress = ctrl_c_after_the_first_rollout
+    with pytest.raises(TrainingError, match="interrupted at episode 2"):
+        trainer.run()
+    state = torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=False)
+    assert state["updates"] == trainer.updates == 4 and trainer.pending_updates is None
+
+
+def test_ctrl_c_while_the_updates_run_waits_for_them_before_the_checkpoint(tmp_path, ctrl_c_raises):
     import threading
 
     trainer = Trainer(tiny(episodes=6, overlap_updates=True, **ONLY_AT_THE_END), tmp_path / "c")
@@ -290,7 +331,7 @@ def test_ctrl_c_while_the_updates_run_waits_for_them_before_the_checkpoint(tmp_p
     assert state["updates"] == trainer.updates == 4  # every update of the first rollout, none cut
 
 
-def test_ctrl_c_right_after_the_update_thread_starts_still_waits_for_it(tmp_path):
+def test_ctrl_c_right_after_the_update_thread_starts_still_waits_for_it(tmp_path, ctrl_c_raises):
     import threading
 
     trainer = Trainer(tiny(episodes=6, overlap_updates=True, **ONLY_AT_THE_END), tmp_path / "c")

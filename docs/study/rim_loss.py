@@ -8,7 +8,8 @@ per-shape protocol this script splits each controller's M1 into
 * ``lost_at_rim``: the cells that disks reaching past the shape's rim miss (``m1_full_disks - lost_at_rim
   - lost_to_overlap = m1``);
 * ``lost_to_overlap``: cells counted twice because two disks overlap (robots closer than 2 r_avoid);
-* ``robots_at_rim``: the share of robots whose disk misses at least one cell that way.
+* ``robots_at_rim``: the share of robots whose disk misses at least one cell that way;
+* ``nearest_neighbour_m``: the mean distance from a robot to its nearest other robot (the swarm's spacing).
 
     python docs/study/rim_loss.py meanshift,shipped,shipped-authors OUT.json [SHAPES]
     python docs/study/rim_loss.py meanshift,shipped OUT.png R      # the last step, rim robots marked
@@ -28,7 +29,7 @@ from lamarl.methods import resolve
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
 LETTERS = [chr(c) for c in range(ord("A"), ord("Z") + 1)] + ["plus"]
-KEYS = ("m1", "m1_full_disks", "lost_at_rim", "lost_to_overlap", "robots_at_rim")
+KEYS = ("m1", "m1_full_disks", "lost_at_rim", "lost_to_overlap", "robots_at_rim", "nearest_neighbour_m")
 
 
 def _full_counts(pos: torch.Tensor, cells: torch.Tensor, l_cell: float, r: float) -> torch.Tensor:
@@ -56,6 +57,7 @@ def split_coverage(pos: torch.Tensor, cells: torch.Tensor, l_cell: float, r: flo
         "lost_at_rim": float((full - held).sum() / n),
         "lost_to_overlap": float((held.sum() - union) / n),
         "robots_at_rim": float((full > held).double().mean()),
+        "nearest_neighbour_m": float(torch.cdist(pos, pos).fill_diagonal_(math.inf).min(1).values.mean()),
     }
 
 

@@ -16,9 +16,11 @@ files in :mod:`lamarl.learn.checkpoints`; :meth:`Trainer.run` is the loop, top t
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -66,14 +68,34 @@ def _wait(worker: threading.Thread | None, finished: threading.Event) -> bool:
     interrupted by Ctrl-C may report a running thread as stopped (CPython issue 90882). The join after it
     only lets the finished thread exit."""
     interrupted = False
-    while not finished.is_set() or (worker is not None and worker.is_alive()):
-        try:
+    while True:
+        try:  # the loop's tests inside too: a Ctrl-C may land anywhere in it
+            if finished.is_set() and (worker is None or not worker.is_alive()):
+                return interrupted
             finished.wait()
             if worker is not None:
                 worker.join()
         except KeyboardInterrupt:
             interrupted = True
-    return interrupted
+
+
+@contextlib.contextmanager
+def _ctrl_c_held(deliver: bool):
+    """Hold Ctrl-C until the block ends, so that it cannot cut the block in half (starting the update thread
+    and noting it; waiting, updating and saving the checkpoint after an interrupt); then, with ``deliver``, let
+    the held Ctrl-C through to the handler that was there before. Only the main thread receives signals: a
+    no-op elsewhere."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+    if held and deliver:
+        signal.raise_signal(signal.SIGINT)
 
 
 def _mean_losses(a: dict, b: dict) -> dict:
@@ -182,13 +204,18 @@ class Trainer:
                     if self.progress:
                         self.progress(self.episode, cfg.episodes, {**row, **self.last_eval})
             except _Stopped as stop:
-                self._join_updates()
-                self.save_checkpoint()
+                with _ctrl_c_held(deliver=False):
+                    self._join_updates()
+                    self.save_checkpoint()
                 raise TrainingError(str(stop)) from None
             except KeyboardInterrupt:
-                self._join_updates()
-                self.save_checkpoint()
-                self.log.event(f"interrupted at episode {self.episode}; checkpoint saved")
+                with _ctrl_c_held(deliver=False):  # a second Ctrl-C does not lose the checkpoint
+                    self._join_updates()
+                    if self.pending_updates is not None:  # rows in the buffer, their updates not yet run
+                        first, self.pending_updates = self.pending_updates, None
+                        self.train_steps(first)
+                    self.save_checkpoint()
+                    self.log.event(f"interrupted at episode {self.episode}; checkpoint saved")
                 raise TrainingInterrupted(
                     f"interrupted at episode {self.episode}/{cfg.episodes}; checkpoint saved. "
                     f"Continue with: lamarl train --resume {self.run_dir}"
@@ -359,9 +386,9 @@ class Trainer:
         for rows in staged:
             self.buffer.push(*rows)
         self.pending_updates = self.episode
-        if self._boundary_after_this_rollout():
-            losses = _mean_losses(losses, self._checked(self.train_steps(self.episode), self.episode))
-            self.pending_updates = None
+        if self._boundary_after_this_rollout():  # unmarked first: a Ctrl-C in them must not run them again
+            first, self.pending_updates = self.episode, None
+            losses = _mean_losses(losses, self._checked(self.train_steps(first), first))
         return rollout, losses
 
     def _boundary_after_this_rollout(self) -> bool:
@@ -373,13 +400,9 @@ class Trainer:
         """train_steps(first_episode) on a worker thread; :meth:`_join_updates` waits for it."""
         finished = threading.Event()
         worker = threading.Thread(target=self._updates_beside, args=(first_episode, done, finished), daemon=True)
-        self._beside = (worker, finished)  # before the start: whatever interrupts from here on waits for it
-        try:
+        with _ctrl_c_held(deliver=True):  # started and noted, or neither
             worker.start()
-        except BaseException:
-            if worker.ident is None:  # it never ran
-                self._beside = None
-            raise
+            self._beside = (worker, finished)
 
     def _join_updates(self) -> bool:
         """Wait for the updates beside the rollout, if any run; whether Ctrl-C came meanwhile. The run's
