@@ -13,11 +13,17 @@ per-shape protocol this script splits each controller's M1 into
 
     python docs/study/rim_loss.py meanshift,shipped,shipped-authors OUT.json [SHAPES]
     python docs/study/rim_loss.py meanshift,shipped OUT.png R      # the last step, rim robots marked
+    python docs/study/rim_loss.py meanshift,shipped OUT.json --reward paper   # where the reward is 1
+
+``--reward BUNDLE`` scores the same rollouts with a bundle's generated reward, its functions given
+``--function-r-avoid`` (default 0.13 m, the tuned preset's margin), and reports, over the last 100 steps,
+how often the reward is 1 for a robot whose disk the rim cuts and for one whose disk it does not.
 
 SHAPES defaults to the 26 letters and "plus"; the rollouts are ``lamarl eval --protocol per-shape
 --steps 300 --seed 0``'s.
 """
 
+import argparse
 import json
 import math
 import sys
@@ -25,6 +31,7 @@ import sys
 import torch
 
 from lamarl.evaluate import evaluate_shapes
+from lamarl.functions.bundle import load_bundle
 from lamarl.methods import resolve
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
 
@@ -99,13 +106,68 @@ def figure(names: list[str], out: str, shape: str) -> None:
     print(f"wrote {out}")
 
 
-def main(names: list[str], out: str, shapes: list[str]) -> None:
+def reward_by_place(name: str, shape: str, bundle, function_r_avoid: float) -> dict[str, float]:
+    """The per-shape rollout of ``name`` on ``shape`` again, its last 100 steps scored with ``bundle``'s reward:
+    robot-steps at the rim and inside, and how many of each earned 1."""
+    make_controller, cfg = resolve(name)
+    cfg = (cfg or AssemblyConfig()).model_copy(
+        update={"shapes": (shape,), "max_steps": None, "function_r_avoid": function_r_avoid, "reward_r_avoid": None}
+    )
+    task = AssemblyTask(cfg, n_envs=1, reward_fn=bundle.reward)
+    task.reset(seed=0)
+    task.set_target(0, 0.0, (0.0, 0.0))  # the evaluation's start and pose: the same rollout as _rollout's
+    controller = make_controller(task)
+    s = task.state
+    cells, l_cell = s.cells[0][s.cell_valid[0]].double(), float(s.l_cell[0])
+    counts = dict.fromkeys(("rim_steps", "rim_rewarded", "inside_steps", "inside_rewarded"), 0.0)
+    with torch.no_grad():
+        for t in range(300):
+            _, reward, _, _, _ = task.step(controller(task))
+            if t < 200:
+                continue
+            pos = task.state.position[0].double()
+            held = (torch.cdist(pos, cells) < cfg.r_avoid).sum(1).double()
+            at_rim = _full_counts(pos, cells, l_cell, cfg.r_avoid) > held
+            won = reward[0] > 0.5
+            counts["rim_steps"] += float(at_rim.sum())
+            counts["rim_rewarded"] += float((won & at_rim).sum())
+            counts["inside_steps"] += float((~at_rim).sum())
+            counts["inside_rewarded"] += float((won & ~at_rim).sum())
+    return counts
+
+
+def _reward_summary(counts: dict[str, float]) -> dict[str, float]:
+    rewarded = counts["rim_rewarded"] + counts["inside_rewarded"]
+    return {
+        "p_reward_at_rim": counts["rim_rewarded"] / max(counts["rim_steps"], 1.0),
+        "p_reward_inside": counts["inside_rewarded"] / max(counts["inside_steps"], 1.0),
+        "rewarded_share_at_rim": counts["rim_rewarded"] / max(rewarded, 1.0),
+        "share_at_rim": counts["rim_steps"] / max(counts["rim_steps"] + counts["inside_steps"], 1.0),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("names", help="controllers or policies, comma-separated (as lamarl eval takes them)")
+    parser.add_argument("out", help="OUT.json, or OUT.png for the figure")
+    parser.add_argument("shapes", nargs="?", default=",".join(LETTERS))
+    parser.add_argument("--reward", help="score the rollouts with this bundle's reward instead")
+    parser.add_argument("--function-r-avoid", type=float, default=0.13)
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    if out.endswith(".png"):
-        figure(names, out, shapes[0])
+    names, shapes = args.names.split(","), args.shapes.split(",")
+    if args.out.endswith(".png"):
+        figure(names, args.out, shapes[0])
         return
     doc = {"command": "python docs/study/rim_loss.py " + " ".join(sys.argv[1:]), "results": {}}
+    bundle = load_bundle(args.reward) if args.reward else None
     for name in names:
+        if bundle is not None:
+            rows = {shape: reward_by_place(name, shape, bundle, args.function_r_avoid) for shape in shapes}
+            total = {k: sum(r[k] for r in rows.values()) for k in next(iter(rows.values()))}
+            doc["results"][name] = {"shapes": rows, "all": {**total, **_reward_summary(total)}}
+            print(name, {k: round(v, 4) for k, v in _reward_summary(total).items()}, flush=True)
+            continue
         rows = {}
         for shape in shapes:
             run, cells, l_cell, r = _rollout(name, shape)
@@ -114,9 +176,9 @@ def main(names: list[str], out: str, shapes: list[str]) -> None:
         doc["results"][name] = rows
         mean = {k: round(sum(r[k] for r in rows.values()) / len(rows), 4) for k in KEYS}
         print(name, mean, flush=True)
-    with open(out, "w") as fh:
+    with open(args.out, "w") as fh:
         json.dump(doc, fh, indent=1)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1].split(","), sys.argv[2], sys.argv[3].split(",") if len(sys.argv) > 3 else LETTERS)
+    main()
