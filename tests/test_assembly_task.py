@@ -102,6 +102,26 @@ def test_unset_sizes_keep_the_default_density(swarm):
     assert cfg.with_swarm(n_robots=30, r_avoid=0.1, r_sense=0.4).area == pytest.approx(1.6)
 
 
+def test_a_density_curriculum_draws_each_shape_at_each_area():
+    cfg = AssemblyConfig(shapes=("R", "L"), areas=(1.6, 2.4))
+    task = AssemblyTask(cfg, n_envs=64)
+    assert [r.name for r in task.regions] == ["R", "L", "R", "L"] and cfg.area == 1.6
+    sizes = [r.n_cell * r.l_cell**2 for r in task.regions]
+    assert sizes[:2] == [pytest.approx(1.6, rel=0.03)] * 2 and sizes[2:] == [pytest.approx(2.4, rel=0.03)] * 2
+    task.reset(seed=0)
+    drawn = set(task.shape_index.tolist())
+    assert drawn == {0, 1, 2, 3}  # 64 envs draw every (shape, area)
+    for e in range(64):  # each env's cells are its region's
+        assert int(task.cell_valid[e].sum()) == task.regions[int(task.shape_index[e])].n_cell
+    assert cfg.with_swarm(n_robots=60).areas is None  # a curriculum does not follow the swarm to another size
+    with pytest.raises(pydantic.ValidationError, match="scaling='area'"):
+        AssemblyConfig(areas=(2.0,), scaling="height")
+    with pytest.raises(pydantic.ValidationError, match="> 0"):
+        AssemblyConfig(areas=(2.0, 0.0))
+    with pytest.raises(InfeasibleShape):  # every area is checked
+        AssemblyTask(AssemblyConfig(shapes="R", areas=(1.6, 0.5)))
+
+
 # ---------------------------------------------------------------------------------------------- perception
 def test_scene_perception():
     p = scene().perception

@@ -353,6 +353,29 @@ def test_ctrl_c_right_after_the_update_thread_starts_still_waits_for_it(tmp_path
     assert state["updates"] == trainer.updates == 4
 
 
+def test_a_density_curriculum_trains_but_validates_and_evaluates_at_the_task_area(tmp_path, monkeypatch):
+    import lamarl.evaluate
+    from lamarl.learn.policy_file import load_policy
+    from lamarl.methods import resolve
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    trainer = Trainer(tiny(task=AssemblyConfig(shapes=("R",), areas=(2.4,))), tmp_path / "run")
+    assert [round(r.n_cell * r.l_cell**2, 1) for r in trainer.task.regions] == [2.4]
+    validated, evaluate_shapes = [], lamarl.evaluate.evaluate_shapes
+    monkeypatch.setattr(
+        lamarl.evaluate,
+        "evaluate_shapes",
+        lambda make, shapes, cfg, **kw: validated.append(cfg) or evaluate_shapes(make, shapes, cfg, **kw),
+    )
+    trainer.run()
+    assert validated and all(cfg.areas is None and cfg.area == 1.6 for cfg in validated)
+    _, config = resolve(str(tmp_path / "run"))
+    assert config.areas is None and config.area == 1.6
+    assert load_policy(tmp_path / "run").task_config.areas is None
+    _, header = load_policy_file(tmp_path / "run" / "policy.pt")
+    assert header["task"]["areas"] == [2.4]  # the file still records how it was trained
+
+
 def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):
     run = tmp_path / "run"
     Trainer(tiny(), run).run()

@@ -108,7 +108,7 @@ def resolve(name: str, bundle=None) -> tuple[Callable, object | None]:
     directory, a policy file); a controller that runs a bundle gets ``paper`` unless ``bundle`` is given.
 
     The task config is ``None`` for controllers (any task suits them) and, for a trained policy, the one
-    it was trained with (its observation layout included)."""
+    it was trained with (its observation layout included), less a density curriculum (``areas``)."""
     if name in CONTROLLERS:
         if CONTROLLERS[name].needs_bundle and bundle is None:  # the paper's functions by default
             from lamarl.functions.bundle import load_bundle
@@ -121,4 +121,5 @@ def resolve(name: str, bundle=None) -> tuple[Callable, object | None]:
 
     actor, header = load_policy_file(resolve_policy(name))
     controller = ActorController(actor)
-    return (lambda task: controller), AssemblyConfig.model_validate(header["task"])
+    task = AssemblyConfig.model_validate(header["task"])  # evaluated at its area, not a training curriculum's
+    return (lambda task: controller), task.model_copy(update={"areas": None})

@@ -104,10 +104,11 @@ class Policy:
 
     @property
     def task_config(self):
-        """The training task's :class:`~lamarl.tasks.assembly.AssemblyConfig`, untruncated (``max_steps=None``)."""
+        """The training task's :class:`~lamarl.tasks.assembly.AssemblyConfig`, untruncated (``max_steps=None``)
+        and at its area alone (a training curriculum's ``areas`` dropped): the task to evaluate it on."""
         from lamarl.tasks.assembly import AssemblyConfig
 
-        return AssemblyConfig.model_validate({**self.header["task"], "max_steps": None})
+        return AssemblyConfig.model_validate({**self.header["task"], "max_steps": None, "areas": None})
 
     def make_task(self, n_envs: int = 1, device: str = "cpu", **overrides):
         """An :class:`~lamarl.tasks.assembly.AssemblyTask` with the policy's settings; ``overrides`` replace

@@ -481,7 +481,7 @@ class Trainer:
 
         t0 = time.perf_counter()
         controller = ActorController(self.shipped_actor)
-        eval_cfg = self.cfg.task.model_copy(update={"max_steps": None})
+        eval_cfg = self.cfg.task.model_copy(update={"max_steps": None, "areas": None})  # at the task's area
         results, _ = evaluate_shapes(
             lambda task: controller,
             self.cfg.eval_shapes,

@@ -130,6 +130,12 @@ class AssemblyConfig(BaseModel):
     area: float | None = Field(
         None, gt=0, description="shape cell area (m^2) when scaling='area'; unset: 1.6 x (n/30) x (r_avoid/0.1)^2"
     )
+    areas: tuple[float, ...] | None = Field(
+        None,
+        min_length=1,
+        description="a density curriculum for training (scaling='area'): each reset draws the env's shape from "
+        "every shape at every one of these areas (m^2); None: area alone. Evaluations of a trained policy use area",
+    )
     height: float = Field(2.2, gt=0, description="shape height (m) when scaling='height'")
     cell_size: float | None = Field(None, gt=0, description="approximate cell side l_cell (m); unset: 0.56 r_avoid")
     randomize_pose: bool = Field(True, description="random rotation and offset at reset")
@@ -148,9 +154,18 @@ class AssemblyConfig(BaseModel):
     def _tuple(cls, v):
         return (v,) if isinstance(v, str) else tuple(v)
 
+    @field_validator("areas")
+    @classmethod
+    def _positive_areas(cls, v):
+        if v is not None and min(v) <= 0:
+            raise ValueError(f"every area must be > 0, got {v}")
+        return v
+
     @model_validator(mode="after")
     def _scale_with_swarm(self) -> AssemblyConfig:
         """Fill the unset sizes from the density rule (see the class docstring); a no-op at the defaults."""
+        if self.areas is not None and self.scaling != "area":
+            raise ValueError(f"areas needs scaling='area', got scaling={self.scaling!r}")
         robot = self.r_avoid / REFERENCE_R_AVOID
         # below 3 robots a letter at the default density is too thin for a single full cell: keep 3's size
         length = math.sqrt(max(self.n_robots, 3) / REFERENCE_ROBOTS) * robot
@@ -175,9 +190,10 @@ class AssemblyConfig(BaseModel):
 
     def with_swarm(self, **changes) -> AssemblyConfig:
         """This config with ``changes`` (e.g. ``n_robots``, ``r_avoid``, ``r_sense``) and every size derived
-        again from the density rule (a policy trained at the default density, run with another swarm)."""
+        again from the density rule (a policy trained at the default density, run with another swarm). A
+        training curriculum's ``areas`` is dropped."""
         data = self.model_dump()
-        for size in ("area", "cell_size", "offset_range"):
+        for size in ("area", "areas", "cell_size", "offset_range"):
             data.pop(size)
         for margin in ("function_r_avoid", "reward_r_avoid"):  # a safety margin keeps its ratio to r_avoid
             if getattr(self, margin) is not None:
@@ -264,8 +280,9 @@ class AssemblyTask:
         self.device = resolve_device(device)
         self.reward_fn = reward_fn
         cfg = self.config
-        self.regions: list[Region] = [
-            get_shape(s, scaling=cfg.scaling, area=cfg.area, height=cfg.height, cell_size=cfg.cell_size)
+        self.regions: list[Region] = [  # with a curriculum, every shape at each of its areas in turn
+            get_shape(s, scaling=cfg.scaling, area=area, height=cfg.height, cell_size=cfg.cell_size)
+            for area in (cfg.areas or (cfg.area,))
             for s in cfg.shapes
         ]
         if cfg.check_feasible:
