@@ -95,6 +95,13 @@ def test_presets_and_methods():
     apart = tiny(reward_margin=1.0)  # the prior keeps its margin, the reward tests contact
     assert (apart.task.function_r_avoid, apart.task.reward_r_avoid) == (0.13, 0.1)
     assert apart.task.with_swarm(r_avoid=0.5).reward_r_avoid == pytest.approx(0.5)
+    assert tuned.task.areas == (2.0, 2.4) and tuned.task.area == 1.6  # the density curriculum, round 15
+    assert official.task.areas is None and paper.task.areas is None
+    assert robots.task.areas == (pytest.approx(1.25 * robots.task.area), pytest.approx(1.5 * robots.task.area))
+    assert TrainConfig(method="airl", experts="demos").task.areas is None  # its demonstrations are at 1.6
+    assert TrainConfig(method="airl", experts="demos", area_scales=(1.5,)).task.areas == (2.4,)
+    with pytest.raises(ConfigError, match="scaling='area'"):
+        tiny(task=AssemblyConfig(scaling="height", check_feasible=False))
     with pytest.raises(ConfigError, match="alpha > 0"):
         tiny(alpha=0.0)
     with pytest.raises(ValueError):
@@ -564,9 +571,12 @@ def test_presets_are_the_documented_values_and_explicit_fields_win():
     assert (official["epsilon"], paper["epsilon"]) == (0.1, 0.6)
     # tuned = the authors' code + a ~17x prior weight + the functions' 1.3 r_avoid safety margin + the paper's
     # exploration rate + normalised observations + 1000 episodes, shipping the best periodic evaluation's
-    # target actor
+    # target actor, trained on sparser shapes
     changed = {k for k in tuned if tuned[k] != official.get(k)}
-    assert changed == {"alpha", "function_margin", "epsilon", "obs_norm", "episodes", "keep_best", "ship_actor"}
+    assert changed == {
+        "alpha", "function_margin", "epsilon", "obs_norm", "episodes", "keep_best", "ship_actor", "area_scales"
+    }  # fmt: skip
+    assert (tuned["area_scales"], official["area_scales"], paper["area_scales"]) == ((1.25, 1.5), None, None)
     assert (tuned["ship_actor"], official["ship_actor"], paper["ship_actor"]) == ("target", "online", "online")
     assert tuned["function_margin"] == 1.3 and tuned["obs_norm"] and tuned["episodes"] == 1000
     assert (tuned["alpha"], tuned["epsilon"]) == (0.25, paper["epsilon"])
@@ -835,7 +845,7 @@ def test_keep_best_ships_the_best_periodic_evaluation_and_survives_resume(tmp_pa
     results, _ = evaluate_shapes(
         lambda task: ActorController(actor),
         cfg.eval_shapes,
-        cfg.task.model_copy(update={"max_steps": None}),
+        cfg.validation_task,
         steps=cfg.eval_steps,
         seed=12345,
         n_envs=cfg.eval_envs,
@@ -900,12 +910,14 @@ def test_a_run_from_before_keep_best_resumes_as_it_started(tmp_path):
     run = tmp_path / "run"
     Trainer(tiny(episodes=2, eval_every=2), run).run()
     saved = json.loads((run / "config.json").read_text())
-    for field in ("keep_best", "eval_envs", "best_max_pairs", "keep_policies", "ship_actor"):
+    for field in ("keep_best", "eval_envs", "best_max_pairs", "keep_policies", "ship_actor", "area_scales"):
         del saved[field]
+    del saved["task"]["areas"]
     (run / "config.json").write_text(json.dumps(saved))
     cfg = config_from_run(run)
     assert cfg.keep_best is False and cfg.eval_envs == 1
     assert cfg.preset == "tuned" and cfg.ship_actor == "online"  # what it shipped before the tuned default changed
+    assert cfg.task.areas is None  # it trained at the task's area alone
 
 
 def test_an_interrupted_evaluation_is_done_again_on_resume(tmp_path, monkeypatch):

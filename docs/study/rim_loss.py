@@ -18,6 +18,7 @@ per-shape protocol this script splits each controller's M1 into
 ``--reward BUNDLE`` scores the same rollouts with a bundle's generated reward, its functions given
 ``--function-r-avoid`` (default 0.13 m, the tuned preset's margin), and reports, over the last 100 steps,
 how often the reward is 1 for a robot whose disk the rim cuts and for one whose disk it does not.
+``--area A`` runs every rollout on shapes of A m^2 (default: the evaluation's 1.6).
 
 SHAPES defaults to the 26 letters and "plus"; the rollouts are ``lamarl eval --protocol per-shape
 --steps 300 --seed 0``'s.
@@ -68,10 +69,15 @@ def split_coverage(pos: torch.Tensor, cells: torch.Tensor, l_cell: float, r: flo
     }
 
 
-def _rollout(name: str, shape: str):
+def _config(cfg: AssemblyConfig | None, area: float | None) -> AssemblyConfig:
+    cfg = cfg or AssemblyConfig()
+    return cfg if area is None else cfg.model_copy(update={"area": area})
+
+
+def _rollout(name: str, shape: str, area: float | None = None):
     """The per-shape rollout of ``name`` on ``shape`` and the cells it was scored on."""
     make_controller, cfg = resolve(name)
-    cfg = cfg or AssemblyConfig()
+    cfg = _config(cfg, area)
     _, runs = evaluate_shapes(make_controller, [shape], cfg, steps=300, seed=0, record=True)
     task = AssemblyTask(cfg.model_copy(update={"shapes": (shape,), "max_steps": None}), n_envs=1)
     task.reset(seed=0)
@@ -80,7 +86,7 @@ def _rollout(name: str, shape: str):
     return next(iter(runs.values())), s.cells[0][s.cell_valid[0]], float(s.l_cell[0]), cfg.r_avoid
 
 
-def figure(names: list[str], out: str, shape: str) -> None:
+def figure(names: list[str], out: str, shape: str, area: float | None = None) -> None:
     """Each controller's swarm at the last step on ``shape``: r_avoid disks, red where the rim cuts them."""
     import matplotlib
 
@@ -89,7 +95,7 @@ def figure(names: list[str], out: str, shape: str) -> None:
 
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 4.4), squeeze=False)
     for ax, name in zip(axes[0], names):
-        run, cells, l_cell, r = _rollout(name, shape)
+        run, cells, l_cell, r = _rollout(name, shape, area)
         pos = run.positions[-1][0]
         split = split_coverage(pos, cells, l_cell, r)
         full = _full_counts(pos.double(), cells.double(), l_cell, r)
@@ -106,11 +112,11 @@ def figure(names: list[str], out: str, shape: str) -> None:
     print(f"wrote {out}")
 
 
-def reward_by_place(name: str, shape: str, bundle, function_r_avoid: float) -> dict[str, float]:
+def reward_by_place(name: str, shape: str, bundle, function_r_avoid: float, area: float | None = None) -> dict:
     """The per-shape rollout of ``name`` on ``shape`` again, its last 100 steps scored with ``bundle``'s reward:
     robot-steps at the rim and inside, and how many of each earned 1."""
     make_controller, cfg = resolve(name)
-    cfg = (cfg or AssemblyConfig()).model_copy(
+    cfg = _config(cfg, area).model_copy(
         update={"shapes": (shape,), "max_steps": None, "function_r_avoid": function_r_avoid, "reward_r_avoid": None}
     )
     task = AssemblyTask(cfg, n_envs=1, reward_fn=bundle.reward)
@@ -153,24 +159,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("shapes", nargs="?", default=",".join(LETTERS))
     parser.add_argument("--reward", help="score the rollouts with this bundle's reward instead")
     parser.add_argument("--function-r-avoid", type=float, default=0.13)
+    parser.add_argument("--area", type=float, help="the shapes' area (m^2) of every rollout; default 1.6")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     names, shapes = args.names.split(","), args.shapes.split(",")
     if args.out.endswith(".png"):
-        figure(names, args.out, shapes[0])
+        figure(names, args.out, shapes[0], args.area)
         return
     doc = {"command": "python docs/study/rim_loss.py " + " ".join(sys.argv[1:]), "results": {}}
     bundle = load_bundle(args.reward) if args.reward else None
     for name in names:
         if bundle is not None:
-            rows = {shape: reward_by_place(name, shape, bundle, args.function_r_avoid) for shape in shapes}
+            rows = {shape: reward_by_place(name, shape, bundle, args.function_r_avoid, args.area) for shape in shapes}
             total = {k: sum(r[k] for r in rows.values()) for k in next(iter(rows.values()))}
             doc["results"][name] = {"shapes": rows, "all": {**total, **_reward_summary(total)}}
             print(name, {k: round(v, 4) for k, v in _reward_summary(total).items()}, flush=True)
             continue
         rows = {}
         for shape in shapes:
-            run, cells, l_cell, r = _rollout(name, shape)
+            run, cells, l_cell, r = _rollout(name, shape, args.area)
             steps = [split_coverage(run.positions[t][0], cells, l_cell, r) for t in range(-100, 0)]
             rows[shape] = {k: sum(row[k] for row in steps) / len(steps) for k in KEYS}
         doc["results"][name] = rows

@@ -143,6 +143,16 @@ class TrainConfig(BaseModel):
         authors=None,
         gt=0,
     )
+    area_scales: tuple[float, ...] | None = setting(
+        (1.25, 1.5),
+        "a density curriculum: train on every shape at each of these multiples of the task's area (2.0 and 2.4 m^2 "
+        "at the default 1.6), sparse enough for the reward's collision test at the margin to be met once "
+        "assembled; validation and evaluation stay at the task's area. Unset: the task's area. Off for AIRL, "
+        "whose demonstrations are at the task's area. An explicit task.areas wins (tuned: on, "
+        "docs/study_collisions.md round 15)",
+        paper=None,
+        authors=None,
+    )
     reward_margin: float | None = Field(
         None,
         gt=0,
@@ -216,6 +226,7 @@ class TrainConfig(BaseModel):
 
     @model_validator(mode="after")
     def _fill(self) -> TrainConfig:
+        explicit = set(self.model_fields_set)
         if self.preset in _PRESET_KEY:
             for name, value in preset_values(self.preset).items():
                 if name not in self.model_fields_set:
@@ -241,10 +252,21 @@ class TrainConfig(BaseModel):
             update["function_r_avoid"] = round(self.function_margin * self.task.r_avoid, 12)
         if self.reward_margin is not None and self.task.reward_r_avoid is None:
             update["reward_r_avoid"] = round(self.reward_margin * self.task.r_avoid, 12)
+        if method.needs_experts and "area_scales" not in explicit:
+            self.area_scales = None
+        if self.area_scales is not None and self.task.areas is None:
+            if self.task.scaling != "area":
+                raise ConfigError(f"area_scales needs the task's scaling='area', got {self.task.scaling!r}")
+            update["areas"] = tuple(round(k * self.task.area, 12) for k in self.area_scales)
         self.task = self.task.model_copy(update=update)
         if self.buffer_rows < self.batch_size:
             raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")
         return self
+
+    @property
+    def validation_task(self) -> AssemblyConfig:
+        """The periodic evaluation's task: untruncated, at the task's area (without the density curriculum)."""
+        return self.task.model_copy(update={"max_steps": None, "areas": None})
 
 
 def preset_values(preset: str) -> dict[str, Any]:

@@ -481,11 +481,10 @@ class Trainer:
 
         t0 = time.perf_counter()
         controller = ActorController(self.shipped_actor)
-        eval_cfg = self.cfg.task.model_copy(update={"max_steps": None, "areas": None})  # at the task's area
         results, _ = evaluate_shapes(
             lambda task: controller,
             self.cfg.eval_shapes,
-            eval_cfg,
+            self.cfg.validation_task,
             steps=self.cfg.eval_steps,
             seed=12345,
             n_envs=self.cfg.eval_envs,
@@ -680,7 +679,7 @@ class Trainer:
 
 
 #: fields added after runs were first written, with the value that reproduces those runs
-_LEGACY = {"keep_best": False, "eval_envs": 1, "ship_actor": "online"}
+_LEGACY = {"keep_best": False, "eval_envs": 1, "ship_actor": "online", "area_scales": None}
 
 
 def config_from_run(run_dir: Path) -> TrainConfig:
