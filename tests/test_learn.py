@@ -100,8 +100,12 @@ def test_presets_and_methods():
     assert robots.task.areas == (pytest.approx(1.25 * robots.task.area), pytest.approx(1.5 * robots.task.area))
     assert TrainConfig(method="airl", experts="demos").task.areas is None  # its demonstrations are at 1.6
     assert TrainConfig(method="airl", experts="demos", area_scales=(1.5,)).task.areas == (2.4,)
+    assert tiny(task=AssemblyConfig(scaling="height")).task.areas is None  # sized by height: no curriculum
     with pytest.raises(ConfigError, match="scaling='area'"):
-        tiny(task=AssemblyConfig(scaling="height", check_feasible=False))
+        tiny(task=AssemblyConfig(scaling="height"), area_scales=(1.5,))
+    for bad in ((), (0.0,), (1.5, -1.0)):
+        with pytest.raises(ValueError, match="area_scales|area scale"):
+            tiny(area_scales=bad)
     with pytest.raises(ConfigError, match="alpha > 0"):
         tiny(alpha=0.0)
     with pytest.raises(ValueError):
@@ -362,7 +366,8 @@ def test_ctrl_c_right_after_the_update_thread_starts_still_waits_for_it(tmp_path
 
 def test_a_density_curriculum_trains_but_validates_and_evaluates_at_the_task_area(tmp_path, monkeypatch):
     import lamarl.evaluate
-    from lamarl.learn.policy_file import load_policy
+    from lamarl.errors import InfeasibleShape
+    from lamarl.learn.policy_file import ActorController, load_policy
     from lamarl.methods import resolve
     from lamarl.tasks.assembly import AssemblyConfig
 
@@ -381,6 +386,16 @@ def test_a_density_curriculum_trains_but_validates_and_evaluates_at_the_task_are
     assert load_policy(tmp_path / "run").task_config.areas is None
     _, header = load_policy_file(tmp_path / "run" / "policy.pt")
     assert header["task"]["areas"] == [2.4]  # the file still records how it was trained
+    trained = config_from_run(tmp_path / "run").task  # the training task, curriculum included
+    policy = ActorController(load_policy_file(tmp_path / "run" / "policy.pt")[0])
+    given, _ = lamarl.evaluate.evaluate_shapes(lambda task: policy, ["R"], trained, steps=1)
+    plain, _ = lamarl.evaluate.evaluate_shapes(
+        lambda task: policy, ["R"], trained.model_copy(update={"areas": None}), steps=1
+    )
+    assert given == plain  # an evaluation is at the task's area, whatever config it is given
+    with pytest.raises(InfeasibleShape):  # a validation area too small for the swarm fails before any episode
+        Trainer(tiny(task=AssemblyConfig(shapes=("R",), area=1.1, areas=(1.6,))), tmp_path / "small")
+    assert not (tmp_path / "small").exists()
 
 
 def test_corrupt_checkpoint_is_reported_and_previous_one_used(tmp_path):

@@ -44,6 +44,37 @@ def test_config_file_sets_everything_and_flags_win(tmp_path):
     assert json.loads((again / "config.json").read_text()) == json.loads((out / "config.json").read_text())
 
 
+def test_settings_beside_a_saved_config_derive_the_task_again(tmp_path):
+    """A run's saved config leaves the task fields its settings derive (margins, curriculum) to those settings,
+    so the flags given beside it win over them too."""
+    out = tmp_path / "run"
+    res = runner.invoke(app, ["train", "--config", _write(tmp_path, _tiny(episodes=2)), "--out", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["area_scales"] == [1.25, 1.5] and saved["task"]["areas"] is None
+    assert saved["function_margin"] == 1.3 and saved["task"]["function_r_avoid"] is None
+    run = TrainConfig.model_validate_json((out / "config.json").read_text())
+    assert run.task.areas == (2.0, 2.4) and run.task.function_r_avoid == 0.13  # the run resolves them
+    cases = {
+        "plain": ([], (2.0, 2.4), 0.13),
+        "no_curriculum": (["--set", "area_scales=null"], None, 0.13),
+        "denser": (["--set", "task.area=2.0", "--set", "function_margin=1.2"], (2.5, 3.0), 0.12),
+    }
+    for name, (flags, areas, r_avoid) in cases.items():
+        again = tmp_path / name
+        args = ["train", "--config", str(out / "config.yaml"), "--out", str(again), "--episodes", "1", *flags]
+        res = runner.invoke(app, [*args, "--json"])
+        assert res.exit_code == 0, res.output
+        cfg = TrainConfig.model_validate_json((again / "config.json").read_text())
+        assert (cfg.task.areas, cfg.task.function_r_avoid) == (areas, r_avoid), name
+
+
+def _write(tmp_path, settings: dict) -> str:
+    path = tmp_path / "settings.yaml"
+    path.write_text(yaml.safe_dump(settings))
+    return str(path)
+
+
 def test_bad_config_files_are_clear(tmp_path):
     broken = tmp_path / "broken.yaml"
     broken.write_text("episodes: [1, 2\n")

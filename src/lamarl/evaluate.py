@@ -259,8 +259,9 @@ class _Setup:
         progress: Callable[[int], None] | None = None,
     ) -> tuple[AssemblyTask, Rollout]:
         """A task on ``shapes`` from the seeded random start, its first shape at the fixed evaluation pose
-        (no rotation, centred), rolled out for ``steps`` steps."""
-        cfg = self.config.model_copy(update={"shapes": shapes, "switch_every": switch_every, "max_steps": None})
+        (no rotation, centred), rolled out for ``steps`` steps, at the task's area (never a training curriculum's)."""
+        update = {"shapes": shapes, "switch_every": switch_every, "max_steps": None, "areas": None}
+        cfg = self.config.model_copy(update=update)
         task = AssemblyTask(cfg, n_envs=self.n_envs, device=self.device, reward_fn=self.reward_fn)
         task.reset(seed=self.seed)
         task.set_target(0, 0.0, (0.0, 0.0))

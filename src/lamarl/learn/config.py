@@ -148,10 +148,11 @@ class TrainConfig(BaseModel):
         "a density curriculum: train on every shape at each of these multiples of the task's area (2.0 and 2.4 m^2 "
         "at the default 1.6), sparse enough for the reward's collision test at the margin to be met once "
         "assembled; validation and evaluation stay at the task's area. Unset: the task's area. Off for AIRL, "
-        "whose demonstrations are at the task's area. An explicit task.areas wins (tuned: on, "
-        "docs/study_collisions.md round 15)",
+        "whose demonstrations are at the task's area, and for scaling='height', unless set. An explicit task.areas "
+        "wins (tuned: on, docs/study_collisions.md round 15)",
         paper=None,
         authors=None,
+        min_length=1,
     )
     reward_margin: float | None = Field(
         None,
@@ -218,6 +219,13 @@ class TrainConfig(BaseModel):
     disc_updates: int = setting(20, "AIRL: discriminator updates per round", authors=20, ge=0)
     disc_every: int = setting(3, "AIRL: a discriminator round every this many episodes", authors=3, ge=1)
 
+    @field_validator("area_scales")
+    @classmethod
+    def _positive_scales(cls, v):
+        if v is not None and min(v) <= 0:
+            raise ValueError(f"every area scale must be > 0, got {v}")
+        return v
+
     @field_validator("method")
     @classmethod
     def _known_method(cls, name: str) -> str:
@@ -252,16 +260,39 @@ class TrainConfig(BaseModel):
             update["function_r_avoid"] = round(self.function_margin * self.task.r_avoid, 12)
         if self.reward_margin is not None and self.task.reward_r_avoid is None:
             update["reward_r_avoid"] = round(self.reward_margin * self.task.r_avoid, 12)
-        if method.needs_experts and "area_scales" not in explicit:
+        if "area_scales" not in explicit and (method.needs_experts or self.task.scaling != "area"):
             self.area_scales = None
         if self.area_scales is not None and self.task.areas is None:
             if self.task.scaling != "area":
-                raise ConfigError(f"area_scales needs the task's scaling='area', got {self.task.scaling!r}")
-            update["areas"] = tuple(round(k * self.task.area, 12) for k in self.area_scales)
+                raise ConfigError(
+                    f"area_scales needs the task's scaling='area', got {self.task.scaling!r} (set area_scales=null)"
+                )
+            update["areas"] = self.curriculum_areas(self.task)
         self.task = self.task.model_copy(update=update)
         if self.buffer_rows < self.batch_size:
             raise ConfigError(f"buffer_rows ({self.buffer_rows}) must be >= batch_size ({self.batch_size})")
         return self
+
+    def curriculum_areas(self, task: AssemblyConfig) -> tuple[float, ...] | None:
+        """The areas ``area_scales`` gives ``task`` (None without a curriculum)."""
+        return None if self.area_scales is None else tuple(round(k * task.area, 12) for k in self.area_scales)
+
+    def to_file(self) -> dict[str, Any]:
+        """Every field as JSON values, except the task fields a setting derives (the margins' r_avoid, the
+        curriculum's areas) where they hold the derived value: read back, beside other settings, they are
+        derived again from those settings, as the flags given beside a config file win."""
+        data = self.model_dump(mode="json")
+        derived = {
+            "function_r_avoid": None
+            if self.function_margin is None
+            else round(self.function_margin * self.task.r_avoid, 12),
+            "reward_r_avoid": None if self.reward_margin is None else round(self.reward_margin * self.task.r_avoid, 12),
+            "areas": self.curriculum_areas(self.task),
+        }
+        for name, value in derived.items():
+            if value is not None and getattr(self.task, name) == value:
+                data["task"][name] = None
+        return data
 
     @property
     def validation_task(self) -> AssemblyConfig:
@@ -339,13 +370,13 @@ def read_config_file(path) -> dict[str, Any]:
 
 
 def write_config_file(cfg: TrainConfig, path) -> None:
-    """The resolved config (every field explicit) in the format of ``path``'s suffix: ``--config`` reads it
-    back to the same run settings."""
+    """The resolved config (every field explicit but the derived task fields, :meth:`TrainConfig.to_file`) in
+    the format of ``path``'s suffix: ``--config`` reads it back to the same run settings."""
     import json
     from pathlib import Path
 
     path = Path(path)
-    data = cfg.model_dump(mode="json")
+    data = cfg.to_file()
     if path.suffix.lower() == ".json":
         path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
     else:

@@ -39,6 +39,7 @@ from lamarl.learn.policy_file import ActorController, PolicyError, save_policy
 from lamarl.learn.run_log import RunLog
 from lamarl.provenance import provenance
 from lamarl.runs import claim_run_dir
+from lamarl.shapes import get_shape
 from lamarl.tasks.assembly import AssemblyTask
 
 LOSSES = ("critic_loss", "actor_loss", "q_mean", "prior_loss")
@@ -126,8 +127,16 @@ class Trainer:
             raise ConfigError(
                 f"method {cfg.method!r} needs a bundle with a prior policy; {self.bundle.describe()} has none"
             )
+        validation = cfg.validation_task  # the task checks the curriculum's areas; the validation's area here
+        if validation.check_feasible:
+            for name in cfg.eval_shapes:
+                shape = get_shape(
+                    name, scaling=validation.scaling, area=validation.area, height=validation.height,
+                    cell_size=validation.cell_size,
+                )  # fmt: skip
+                shape.check_feasible(validation.n_robots, validation.r_avoid)
         if not resuming:  # only once the inputs are known to be valid
-            self.run_dir = claim_run_dir(self.run_dir, cfg.model_dump_json(indent=2), unique=unique)
+            self.run_dir = claim_run_dir(self.run_dir, json.dumps(cfg.to_file(), indent=2), unique=unique)
         self.log = RunLog(self.run_dir)
         self.checkpoints = Checkpointer(self.run_dir)
         # seeding: the network initialisation uses the global generator, all sampling explicit ones
@@ -183,7 +192,7 @@ class Trainer:
     def run(self) -> dict:
         """Train until ``cfg.episodes``: rollout -> updates -> log -> evaluate -> checkpoint; then the policy."""
         cfg = self.cfg
-        (self.run_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
+        (self.run_dir / "config.json").write_text(json.dumps(cfg.to_file(), indent=2))
         with self.log:
             try:
                 if self.eval_due:  # interrupted during the evaluation of the restored episode: redo it

@@ -386,8 +386,8 @@ class AssemblyTask:
         offset: tuple[float, float] | torch.Tensor = (0.0, 0.0),
         env_index: EnvIndex = None,
     ) -> None:
-        """Place shape ``shapes[shape_index]`` with the given pose (radians, metres) in some envs, and
-        perceive it there (the other envs keep their perception)."""
+        """Place shape ``regions[shape_index]`` (``shapes[shape_index]`` without a curriculum) with the given
+        pose (radians, metres) in some envs, and perceive it there (the other envs keep their perception)."""
         self._place_target(shape_index, rotation, offset, _as_index(env_index, self.n_envs, self.device))
         self._refresh(env_index)
 
