@@ -3,6 +3,7 @@ directory keeps the resolved config in the file's format (which --config reads b
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import pytest
@@ -45,28 +46,27 @@ def test_config_file_sets_everything_and_flags_win(tmp_path):
 
 
 def test_settings_beside_a_saved_config_derive_the_task_again(tmp_path):
-    """A run's saved config leaves the task fields its settings derive (margins, curriculum) to those settings,
-    so the flags given beside it win over them too."""
+    """A run's saved config holds the task fields its settings derived (margins, curriculum); read back, they
+    are derived again, so the flags given beside it win over them too."""
     out = tmp_path / "run"
     res = runner.invoke(app, ["train", "--config", _write(tmp_path, _tiny(episodes=2)), "--out", str(out), "--json"])
     assert res.exit_code == 0, res.output
     saved = yaml.safe_load((out / "config.yaml").read_text())
-    assert saved["area_scales"] == [1.25, 1.5] and saved["task"]["areas"] is None
-    assert saved["function_margin"] == 1.3 and saved["task"]["function_r_avoid"] is None
-    run = TrainConfig.model_validate_json((out / "config.json").read_text())
-    assert run.task.areas == (2.0, 2.4) and run.task.function_r_avoid == 0.13  # the run resolves them
+    assert saved["task"]["areas"] == [2.0, 2.4] and saved["task"]["function_r_avoid"] == 0.13  # resolved
     cases = {
         "plain": ([], (2.0, 2.4), 0.13),
         "no_curriculum": (["--set", "area_scales=null"], None, 0.13),
         "denser": (["--set", "task.area=2.0", "--set", "function_margin=1.2"], (2.5, 3.0), 0.12),
     }
-    for name, (flags, areas, r_avoid) in cases.items():
-        again = tmp_path / name
-        args = ["train", "--config", str(out / "config.yaml"), "--out", str(again), "--episodes", "1", *flags]
+    for (name, (flags, areas, r_avoid)), suffix in itertools.product(cases.items(), ("yaml", "json")):
+        again = tmp_path / f"{name}_{suffix}"
+        args = ["train", "--config", str(out / f"config.{suffix}"), "--out", str(again), "--episodes", "1", *flags]
         res = runner.invoke(app, [*args, "--json"])
         assert res.exit_code == 0, res.output
         cfg = TrainConfig.model_validate_json((again / "config.json").read_text())
-        assert (cfg.task.areas, cfg.task.function_r_avoid) == (areas, r_avoid), name
+        assert (cfg.task.areas, cfg.task.function_r_avoid) == (areas, r_avoid), (name, suffix)
+    explicit = _tiny(area_scales=[1.5], task={"areas": [3.0], "function_r_avoid": 0.2})  # written by hand: kept
+    assert read_config_file(_write(tmp_path, explicit))["task"] == {"areas": [3.0], "function_r_avoid": 0.2}
 
 
 def _write(tmp_path, settings: dict) -> str:

@@ -277,23 +277,6 @@ class TrainConfig(BaseModel):
         """The areas ``area_scales`` gives ``task`` (None without a curriculum)."""
         return None if self.area_scales is None else tuple(round(k * task.area, 12) for k in self.area_scales)
 
-    def to_file(self) -> dict[str, Any]:
-        """Every field as JSON values, except the task fields a setting derives (the margins' r_avoid, the
-        curriculum's areas) where they hold the derived value: read back, beside other settings, they are
-        derived again from those settings, as the flags given beside a config file win."""
-        data = self.model_dump(mode="json")
-        derived = {
-            "function_r_avoid": None
-            if self.function_margin is None
-            else round(self.function_margin * self.task.r_avoid, 12),
-            "reward_r_avoid": None if self.reward_margin is None else round(self.reward_margin * self.task.r_avoid, 12),
-            "areas": self.curriculum_areas(self.task),
-        }
-        for name, value in derived.items():
-            if value is not None and getattr(self.task, name) == value:
-                data["task"][name] = None
-        return data
-
     @property
     def validation_task(self) -> AssemblyConfig:
         """The periodic evaluation's task: untruncated, at the task's area (without the density curriculum)."""
@@ -366,17 +349,36 @@ def read_config_file(path) -> dict[str, Any]:
         return {}
     if not isinstance(data, dict) or ("task" in data and not isinstance(data["task"], dict | None)):
         raise ConfigError(f"{path} must hold a mapping of TrainConfig fields (and a 'task' mapping)")
-    return dict(data)
+    return _leave_derived_to_settings(dict(data))
+
+
+def _leave_derived_to_settings(data: dict[str, Any]) -> dict[str, Any]:
+    """A saved config holds the task fields its settings derived (the margins' r_avoid, the curriculum's
+    areas). Unset them where they are exactly what the file's own settings derive, so that they are derived
+    again, and the flags given beside the file (``--set area_scales=null``, ``--set task.area=2.0``) win."""
+    task = dict(data.get("task") or {})
+    r_avoid, area = task.get("r_avoid"), task.get("area")
+    derived = {"function_r_avoid": ("function_margin", r_avoid), "reward_r_avoid": ("reward_margin", r_avoid)}
+    for name, (setting_name, base) in derived.items():
+        scale = data.get(setting_name)
+        if scale is not None and base is not None and task.get(name) == round(scale * base, 12):
+            task[name] = None
+    scales = data.get("area_scales")
+    if scales is not None and area is not None and task.get("areas") == [round(k * area, 12) for k in scales]:
+        task["areas"] = None
+    if task:
+        data["task"] = task
+    return data
 
 
 def write_config_file(cfg: TrainConfig, path) -> None:
-    """The resolved config (every field explicit but the derived task fields, :meth:`TrainConfig.to_file`) in
-    the format of ``path``'s suffix: ``--config`` reads it back to the same run settings."""
+    """The resolved config (every field explicit) in the format of ``path``'s suffix: ``--config`` reads it
+    back to the same run settings."""
     import json
     from pathlib import Path
 
     path = Path(path)
-    data = cfg.to_file()
+    data = cfg.model_dump(mode="json")
     if path.suffix.lower() == ".json":
         path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
     else:

@@ -136,7 +136,7 @@ class Trainer:
                 )  # fmt: skip
                 shape.check_feasible(validation.n_robots, validation.r_avoid)
         if not resuming:  # only once the inputs are known to be valid
-            self.run_dir = claim_run_dir(self.run_dir, json.dumps(cfg.to_file(), indent=2), unique=unique)
+            self.run_dir = claim_run_dir(self.run_dir, cfg.model_dump_json(indent=2), unique=unique)
         self.log = RunLog(self.run_dir)
         self.checkpoints = Checkpointer(self.run_dir)
         # seeding: the network initialisation uses the global generator, all sampling explicit ones
@@ -192,7 +192,7 @@ class Trainer:
     def run(self) -> dict:
         """Train until ``cfg.episodes``: rollout -> updates -> log -> evaluate -> checkpoint; then the policy."""
         cfg = self.cfg
-        (self.run_dir / "config.json").write_text(json.dumps(cfg.to_file(), indent=2))
+        (self.run_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
         with self.log:
             try:
                 if self.eval_due:  # interrupted during the evaluation of the restored episode: redo it
