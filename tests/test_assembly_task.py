@@ -116,7 +116,7 @@ def test_a_density_curriculum_draws_each_shape_at_each_area():
     assert cfg.with_swarm(n_robots=60).areas is None  # a curriculum does not follow the swarm to another size
     with pytest.raises(pydantic.ValidationError, match="scaling='area'"):
         AssemblyConfig(areas=(2.0,), scaling="height")
-    with pytest.raises(pydantic.ValidationError, match="> 0"):
+    with pytest.raises(pydantic.ValidationError, match="areas.1\n.*greater than 0"):
         AssemblyConfig(areas=(2.0, 0.0))
     with pytest.raises(InfeasibleShape):  # every area is checked
         AssemblyTask(AssemblyConfig(shapes="R", areas=(1.6, 0.5)))

@@ -104,7 +104,7 @@ def test_presets_and_methods():
     with pytest.raises(ConfigError, match="scaling='area'"):
         tiny(task=AssemblyConfig(scaling="height"), area_scales=(1.5,))
     for bad in ((), (0.0,), (1.5, -1.0)):
-        with pytest.raises(ValueError, match="area_scales|area scale"):
+        with pytest.raises(ValueError, match="area_scales"):
             tiny(area_scales=bad)
     with pytest.raises(ConfigError, match="alpha > 0"):
         tiny(alpha=0.0)

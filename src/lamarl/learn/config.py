@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
 
 from lamarl.errors import ConfigError
 from lamarl.methods import TRAINABLE, trainable_method
@@ -143,7 +143,7 @@ class TrainConfig(BaseModel):
         authors=None,
         gt=0,
     )
-    area_scales: tuple[float, ...] | None = setting(
+    area_scales: tuple[PositiveFloat, ...] | None = setting(
         (1.25, 1.5),
         "a density curriculum: train on every shape at each of these multiples of the task's area (2.0 and 2.4 m^2 "
         "at the default 1.6), sparse enough for the reward's collision test at the margin to be met once "
@@ -219,13 +219,6 @@ class TrainConfig(BaseModel):
     disc_updates: int = setting(20, "AIRL: discriminator updates per round", authors=20, ge=0)
     disc_every: int = setting(3, "AIRL: a discriminator round every this many episodes", authors=3, ge=1)
 
-    @field_validator("area_scales")
-    @classmethod
-    def _positive_scales(cls, v):
-        if v is not None and min(v) <= 0:
-            raise ValueError(f"every area scale must be > 0, got {v}")
-        return v
-
     @field_validator("method")
     @classmethod
     def _known_method(cls, name: str) -> str:
@@ -257,9 +250,9 @@ class TrainConfig(BaseModel):
             self.task = AssemblyConfig(obs_layout=self.obs_layout, shapes=LETTERS, max_steps=self.episode_length)
         update = {"obs_layout": self.obs_layout, "max_steps": self.episode_length}
         if self.function_margin is not None and self.task.function_r_avoid is None:  # scales with any r_avoid
-            update["function_r_avoid"] = round(self.function_margin * self.task.r_avoid, 12)
+            update["function_r_avoid"] = _scaled(self.function_margin, self.task.r_avoid)
         if self.reward_margin is not None and self.task.reward_r_avoid is None:
-            update["reward_r_avoid"] = round(self.reward_margin * self.task.r_avoid, 12)
+            update["reward_r_avoid"] = _scaled(self.reward_margin, self.task.r_avoid)
         if "area_scales" not in explicit and (method.needs_experts or self.task.scaling != "area"):
             self.area_scales = None
         if self.area_scales is not None and self.task.areas is None:
@@ -275,12 +268,18 @@ class TrainConfig(BaseModel):
 
     def curriculum_areas(self, task: AssemblyConfig) -> tuple[float, ...] | None:
         """The areas ``area_scales`` gives ``task`` (None without a curriculum)."""
-        return None if self.area_scales is None else tuple(round(k * task.area, 12) for k in self.area_scales)
+        return None if self.area_scales is None else tuple(_scaled(k, task.area) for k in self.area_scales)
 
     @property
     def validation_task(self) -> AssemblyConfig:
         """The periodic evaluation's task: untruncated, at the task's area (without the density curriculum)."""
         return self.task.model_copy(update={"max_steps": None, "areas": None})
+
+
+def _scaled(scale: float, base: float) -> float:
+    """A task size a setting derives from another (a margin's r_avoid, a curriculum's area), rounded so that
+    it reads back as written."""
+    return round(scale * base, 12)
 
 
 def preset_values(preset: str) -> dict[str, Any]:
@@ -361,10 +360,10 @@ def _leave_derived_to_settings(data: dict[str, Any]) -> dict[str, Any]:
     derived = {"function_r_avoid": ("function_margin", r_avoid), "reward_r_avoid": ("reward_margin", r_avoid)}
     for name, (setting_name, base) in derived.items():
         scale = data.get(setting_name)
-        if scale is not None and base is not None and task.get(name) == round(scale * base, 12):
+        if scale is not None and base is not None and task.get(name) == _scaled(scale, base):
             task[name] = None
     scales = data.get("area_scales")
-    if scales is not None and area is not None and task.get("areas") == [round(k * area, 12) for k in scales]:
+    if scales is not None and area is not None and task.get("areas") == [_scaled(k, area) for k in scales]:
         task["areas"] = None
     if task:
         data["task"] = task

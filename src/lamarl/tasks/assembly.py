@@ -51,7 +51,7 @@ from dataclasses import fields
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
 
 from lamarl.device import resolve_device
 from lamarl.errors import ConfigError
@@ -130,7 +130,7 @@ class AssemblyConfig(BaseModel):
     area: float | None = Field(
         None, gt=0, description="shape cell area (m^2) when scaling='area'; unset: 1.6 x (n/30) x (r_avoid/0.1)^2"
     )
-    areas: tuple[float, ...] | None = Field(
+    areas: tuple[PositiveFloat, ...] | None = Field(
         None,
         min_length=1,
         description="a density curriculum for training (scaling='area'): each reset draws the env's shape from "
@@ -153,13 +153,6 @@ class AssemblyConfig(BaseModel):
     @classmethod
     def _tuple(cls, v):
         return (v,) if isinstance(v, str) else tuple(v)
-
-    @field_validator("areas")
-    @classmethod
-    def _positive_areas(cls, v):
-        if v is not None and min(v) <= 0:
-            raise ValueError(f"every area must be > 0, got {v}")
-        return v
 
     @model_validator(mode="after")
     def _scale_with_swarm(self) -> AssemblyConfig:
