@@ -62,16 +62,6 @@ def task_config(
         raise ConfigError(f"invalid option {validation_message(exc)}") from None
 
 
-def check_shapes(names: list[str], cfg: AssemblyConfig) -> None:
-    """Load every shape and check it fits the swarm before any progress bar starts (errors stay one line)."""
-    from lamarl.shapes import get_shape
-
-    for name in names:
-        region = get_shape(name, scaling=cfg.scaling, area=cfg.area, height=cfg.height, cell_size=cfg.cell_size)
-        if cfg.check_feasible:
-            region.check_feasible(cfg.n_robots, cfg.r_avoid)
-
-
 def set_threads(device: str, threads: int = 1) -> None:
     """1 torch thread on CPU by default (the machine is shared; see the benchmarks). Checks the device
     first, so that a command refuses it before it starts any work or progress display."""

@@ -12,7 +12,6 @@ from lamarl.cli.common import (
     DeviceOpt,
     JsonOpt,
     SeedOpt,
-    check_shapes,
     emit_json,
     results_table,
     set_threads,
@@ -83,7 +82,7 @@ def evaluate(
     if area is not None:
         task_cfg = task_cfg.model_copy(update={"area": area})
     names = parse_shape_list(shapes)
-    check_shapes(names, task_cfg)
+    task_cfg.check_shapes(names)
     record = bool(png or gif or mp4)
     reward_fn = bundle.reward if bundle is not None else None
     with Progress(

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from lamarl.cli.common import JsonOpt, SeedOpt, check_shapes, emit_json, set_threads, stderr
+from lamarl.cli.common import JsonOpt, SeedOpt, emit_json, set_threads, stderr
 from lamarl.errors import ConfigError
 from lamarl.methods import CONTROLLERS
 
@@ -43,7 +43,7 @@ def collect(
         raise ConfigError(f"--obs-layout must be 'paper' or 'official', got {obs_layout!r}")
     names = parse_shape_list(shapes)
     task = AssemblyConfig(obs_layout=obs_layout, shapes=tuple(names), n_robots=robots, max_steps=episode_length)
-    check_shapes(names, task)
+    task.check_shapes(names)
     command = provenance()["command"] or "lamarl experts collect"
     spec = expert_spec(
         task, controller=controller, pairs=pairs, envs=envs, episode_length=episode_length, seed=seed, command=command

@@ -17,7 +17,6 @@ from lamarl.cli.common import (
     SwarmRAvoidOpt,
     SwarmRobotsOpt,
     SwarmRSenseOpt,
-    check_shapes,
     emit_json,
     results_table,
     set_threads,
@@ -51,7 +50,7 @@ def run_sequence(
         bundle = load_bundle(functions)
     controller_method(controller_name)  # an unknown name fails before a bundle is asked for
     controller = make_controller(controller_name, bundle)
-    check_shapes(shapes, config)
+    config.check_shapes(shapes)
     with Progress(
         TextColumn("[bold]simulate"),
         BarColumn(),

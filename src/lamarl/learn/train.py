@@ -39,7 +39,6 @@ from lamarl.learn.policy_file import ActorController, PolicyError, save_policy
 from lamarl.learn.run_log import RunLog
 from lamarl.provenance import provenance
 from lamarl.runs import claim_run_dir
-from lamarl.shapes import get_shape
 from lamarl.tasks.assembly import AssemblyTask
 
 LOSSES = ("critic_loss", "actor_loss", "q_mean", "prior_loss")
@@ -127,14 +126,8 @@ class Trainer:
             raise ConfigError(
                 f"method {cfg.method!r} needs a bundle with a prior policy; {self.bundle.describe()} has none"
             )
-        validation = cfg.validation_task  # the task checks the curriculum's areas; the validation's area here
-        if validation.check_feasible:
-            for name in cfg.eval_shapes:
-                shape = get_shape(
-                    name, scaling=validation.scaling, area=validation.area, height=validation.height,
-                    cell_size=validation.cell_size,
-                )  # fmt: skip
-                shape.check_feasible(validation.n_robots, validation.r_avoid)
+        # the task checks the training areas; the validation's area is checked here, before any episode
+        cfg.validation_task.check_shapes(cfg.eval_shapes)
         if not resuming:  # only once the inputs are known to be valid
             self.run_dir = claim_run_dir(self.run_dir, cfg.model_dump_json(indent=2), unique=unique)
         self.log = RunLog(self.run_dir)

@@ -194,6 +194,14 @@ class AssemblyConfig(BaseModel):
         data["physics"] = {k: v for k, v in data["physics"].items() if k not in ("arena_half", "body_radius")}
         return AssemblyConfig.model_validate({**data, **changes})
 
+    def check_shapes(self, names) -> None:
+        """Load every shape at this config's size and check it fits the swarm, before any work starts (so an
+        infeasible or malformed shape is one clear error, not a failure midway)."""
+        for name in names:
+            region = get_shape(name, scaling=self.scaling, area=self.area, height=self.height, cell_size=self.cell_size)
+            if self.check_feasible:
+                region.check_feasible(self.n_robots, self.r_avoid)
+
     @property
     def functions_r_avoid(self) -> float:
         """The ``r_avoid`` constant of the basic APIs: the generated prior's, and the reward's unless
