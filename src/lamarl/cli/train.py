@@ -67,8 +67,10 @@ def _run(trainer, json_out: bool, log_every: int = 50) -> dict:
         emit_json(summary)
     else:
         Console().print(
-            f"done: {summary['episodes_done']} episodes in {summary['wall_seconds']:.1f} s "
-            f"({summary['seconds_per_episode']:.3f} s/episode); run directory {summary['run_dir']}"
+            f"done: {summary['episodes_done']} episodes in {summary['wall_seconds']:.1f} s of rollouts and updates "
+            f"({summary['seconds_per_episode']:.3f} s/episode), plus "
+            f"{summary['timing_seconds'].get('evaluation', 0.0):.1f} s of periodic evaluations; "
+            f"run directory {summary['run_dir']}"
         )
     return summary
 
