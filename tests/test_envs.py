@@ -63,3 +63,19 @@ def test_bad_arguments_are_clear():
         s = env.task.state
         assert int(s.shape_index[0]) == 1
         assert s.cells[0][s.cell_valid[0]].abs().max() < env.task.config.physics.arena_half
+    with pytest.raises(ConfigError, match="areas"):
+        env.reset(seed=0, options={"shape": "R", "area": 2.0})
+    with pytest.raises(ConfigError, match="needs options"):
+        env.reset(seed=0, options={"area": env.task.config.area})
+
+
+def test_reset_picks_the_area_of_a_curriculum():
+    env = envs.parallel_env(**{**SMALL, "shape": ["R", "plus"], "areas": [1.2, 2.4]})
+    cells = {}
+    for area in (None, 1.2, 2.4):
+        options = {"shape": "plus"} if area is None else {"shape": "plus", "area": area}
+        env.reset(seed=0, options=options)
+        s = env.task.state
+        assert env.task.regions[int(s.shape_index[0])].name == "plus"
+        cells[area] = int(s.cell_valid[0].sum())
+    assert cells[None] == cells[1.2] < cells[2.4]  # the first area by default; the sparser shape has more cells

@@ -102,17 +102,14 @@ class AssemblyParallelEnv(ParallelEnv):
     # ------------------------------------------------------------------ the API
     def reset(self, seed: int | None = None, options: dict | None = None):
         """A new episode; ``seed`` reseeds the task's generator (unseeded: fresh entropy on the first reset,
-        then the generator's continuation). ``options={"shape": name_or_index}`` picks the target shape."""
+        then the generator's continuation). ``options={"shape": name_or_index}`` picks the target shape;
+        with a density curriculum (``areas=[...]``), ``"area"`` picks its area (default: the first)."""
         if seed is None and not self._seeded:
             seed = int(np.random.SeedSequence().entropy % (2**63))
         self._seeded = True
         obs, _ = self.task.reset(seed=seed)
-        if options and "shape" in options:
-            names = [r.name for r in self.task.regions]
-            choice = options["shape"]
-            index = choice if isinstance(choice, int) else names.index(choice) if choice in names else -1
-            if not 0 <= index < len(names):
-                raise ConfigError(f"options['shape'] must be one of {names} or an index, got {choice!r}")
+        if options and ("shape" in options or "area" in options):
+            index = self._region_index(options)
             reach = float(self.task._bank_offset[index])  # this shape's room in the arena
             offset = self.task.offset[0].clone().clamp(-reach, reach)
             self.task.set_target(index, float(self.task.rotation[0]), offset)
@@ -120,6 +117,22 @@ class AssemblyParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._obs = obs[0].numpy()
         return self._per_agent(self._obs), self._infos()
+
+    def _region_index(self, options: dict) -> int:
+        """The task's region for ``options``: the bank holds every shape at each area in turn."""
+        cfg = self.task.config
+        areas = list(cfg.areas or (cfg.area,))
+        names = [r.name for r in self.task.regions[: len(cfg.shapes)]]
+        if "shape" not in options:
+            raise ConfigError("options['area'] needs options['shape'] too")
+        choice = options["shape"]
+        shape = choice if isinstance(choice, int) else names.index(choice) if choice in names else -1
+        if not 0 <= shape < len(names):
+            raise ConfigError(f"options['shape'] must be one of {names} or an index, got {choice!r}")
+        area = options.get("area", areas[0])
+        if area not in areas:
+            raise ConfigError(f"options['area'] must be one of the task's areas {areas}, got {area!r}")
+        return areas.index(area) * len(names) + shape
 
     def step(self, actions: dict):
         """Apply each live agent's force (a missing agent applies none)."""
