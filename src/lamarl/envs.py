@@ -119,20 +119,18 @@ class AssemblyParallelEnv(ParallelEnv):
         return self._per_agent(self._obs), self._infos()
 
     def _region_index(self, options: dict) -> int:
-        """The task's region for ``options``: the bank holds every shape at each area in turn."""
-        cfg = self.task.config
-        areas = list(cfg.areas or (cfg.area,))
-        names = [r.name for r in self.task.regions[: len(cfg.shapes)]]
+        """The task's region for ``options``: a shape by name or index, at ``options['area']`` if given."""
+        names = [r.name for r in self.task.regions[: len(self.task.config.shapes)]]
         if "shape" not in options:
             raise ConfigError("options['area'] needs options['shape'] too")
         choice = options["shape"]
         shape = choice if isinstance(choice, int) else names.index(choice) if choice in names else -1
         if not 0 <= shape < len(names):
             raise ConfigError(f"options['shape'] must be one of {names} or an index, got {choice!r}")
-        area = options.get("area", areas[0])
-        if area not in areas:
-            raise ConfigError(f"options['area'] must be one of the task's areas {areas}, got {area!r}")
-        return areas.index(area) * len(names) + shape
+        try:
+            return self.task.region_index(shape, options.get("area"))
+        except ConfigError as exc:
+            raise ConfigError(f"options['area']: {exc}") from None
 
     def step(self, actions: dict):
         """Apply each live agent's force (a missing agent applies none)."""

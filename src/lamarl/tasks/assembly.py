@@ -380,6 +380,15 @@ class AssemblyTask:
         return low + (high - low) * u
 
     # ------------------------------------------------------------------ target placement
+    def region_index(self, shape: int, area: float | None = None) -> int:
+        """The index in ``regions`` of ``shapes[shape]`` at ``area``, one of the curriculum's areas (default:
+        the first; without a curriculum, the task's area)."""
+        areas = list(self.config.areas or (self.config.area,))
+        area = areas[0] if area is None else area
+        if area not in areas:
+            raise ConfigError(f"area must be one of the task's areas {areas}, got {area!r}")
+        return areas.index(area) * len(self.config.shapes) + shape
+
     def set_target(
         self,
         shape_index: int | torch.Tensor,
