@@ -378,3 +378,66 @@ def test_generate_command(tmp_path):
             ],
         )
     assert isinstance(res.exception, GenerationFailed) and "no acceptable functions" in str(res.exception)
+
+
+# ---------------------------------------------------------------------------------------------- answered by hand
+def _answer(directory, replies, stop):
+    """A person at the folder: answers request-N.md with reply-N.md (written, then renamed) in order."""
+    import time as _time
+
+    n = 0
+    while not stop.is_set() and n < len(replies):
+        if (directory / f"request-{n + 1}.md").is_file():
+            n += 1
+            tmp = directory / f"reply-{n}.tmp"
+            tmp.write_text(replies[n - 1])
+            tmp.rename(directory / f"reply-{n}.md")
+        _time.sleep(0.05)
+
+
+@pytest.mark.slow
+def test_answer_dir_generates_from_replies_written_to_files_and_reuses_them(tmp_path):
+    import threading
+
+    from lamarl.cli import app as cli_app
+
+    answers, out = tmp_path / "answers", tmp_path / "bundle"
+    stop = threading.Event()
+    person = threading.Thread(target=_answer, args=(answers, [analysis_reply(), code_reply(), review_reply()], stop))
+    person.start()
+    try:
+        args = ["generate", "--answer-dir", str(answers), "-o", str(out), "--mode", "robot", "--json"]
+        result = CliRunner().invoke(cli_app, args)
+    finally:
+        stop.set()
+        person.join()
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["status"] == "ok" and doc["usage"]["requests"] == 3
+    first = (answers / "request-1.md").read_text()
+    assert "## system" in first and "## user" in first and "reply-1.md" in first
+    assert json.loads((answers / "request-1.json").read_text())["messages"][0]["role"] == "system"
+    provenance = read_meta(out).provenance
+    assert provenance["model"] == "manual" and provenance["server"]["base_url"] == "answer-dir"
+    # the same requests again (another bundle folder, so no reply cache): the answered files serve them
+    again = CliRunner().invoke(
+        cli_app,
+        ["generate", "--answer-dir", str(answers), "-o", str(tmp_path / "again"), "--mode", "robot", "--json"],
+    )
+    assert again.exit_code == 0, again.output
+    assert json.loads(again.stdout)["status"] == "ok"
+    assert sorted(p.name for p in answers.glob("request-*.json")) == [f"request-{i}.json" for i in (1, 2, 3)]
+
+
+def test_answer_dir_waits_no_longer_than_the_generation_may(tmp_path):
+    from lamarl.llm.client import AnswerDirClient, ChatRequest
+
+    client = AnswerDirClient(tmp_path / "a")
+    request = ChatRequest(
+        model="manual", messages=({"role": "user", "content": "hi"},), tag="analysis.0", timeout_s=0.3
+    )
+    with pytest.raises(LLMTimeout, match="reply-1.md"):
+        client.complete(request)
+    (tmp_path / "a" / "reply-1.md").write_text("hello")  # answered late: the same request keeps its number
+    assert client.complete(request).text == "hello"
+    assert not (tmp_path / "a" / "request-2.json").exists()

@@ -224,16 +224,34 @@ def average_row(results: list[ShapeResult]) -> ShapeResult:
     return ShapeResult(shape="Avg", steps=results[0].steps, n_envs=results[0].n_envs, **means)
 
 
-#: The columns of every results table (terminal, markdown, comparison): header -> cell text.
-COLUMNS: dict[str, Callable[[ShapeResult], str]] = {
-    "M1 coverage": lambda r: f"{r.m1_mean:.3f} ({r.m1_std:.3f})",
-    "M2 uniformity": lambda r: f"{r.m2_mean:.1f} ({r.m2_std:.1f})",
-    "M2 authors' formula": lambda r: f"{r.m2_official_mean:.2f} ({r.m2_official_std:.2f})",
-    "colliding pairs / step": lambda r: f"{r.collisions_per_step:.2f}",
-    "pairs / step, last 100": lambda r: f"{r.collisions_per_step_last_100:.2f}",
-    "M1, last 100": lambda r: f"{r.m1_last_100:.3f}",
-    "M2, last 100": lambda r: f"{r.m2_last_100:.1f}",
-}
+@dataclass(frozen=True)
+class Column:
+    """One column of the results tables: its markdown header, its terminal header (80 columns), its text."""
+
+    header: str
+    short: str
+    cell: Callable[[ShapeResult], str]
+    last_100: bool = False  # a column of the last 100 steps: left out where a shape runs at most 100 steps
+
+
+def _rate(x: float) -> str:
+    from lamarl.tables import rate
+
+    return rate(x)
+
+
+#: The columns of every results table (terminal, markdown, comparison), in order.
+TABLE_COLUMNS: tuple[Column, ...] = (
+    Column("M1 coverage", "M1", lambda r: f"{r.m1_mean:.3f} ({r.m1_std:.3f})"),
+    Column("M2 uniformity", "M2", lambda r: f"{r.m2_mean:.1f} ({r.m2_std:.1f})"),
+    Column("M2 authors' formula", "M2 auth", lambda r: f"{r.m2_official_mean:.2f} ({r.m2_official_std:.2f})"),
+    Column("colliding pairs / step", "pairs", lambda r: _rate(r.collisions_per_step)),
+    Column("pairs / step, last 100", "pairs\nlast100", lambda r: _rate(r.collisions_per_step_last_100), True),
+    Column("M1, last 100", "M1\nlast100", lambda r: f"{r.m1_last_100:.3f}", True),
+    Column("M2, last 100", "M2\nlast100", lambda r: f"{r.m2_last_100:.1f}", True),
+)
+#: header -> cell text, every column (the comparison's markdown reads this).
+COLUMNS: dict[str, Callable[[ShapeResult], str]] = {c.header: c.cell for c in TABLE_COLUMNS}
 
 Protocol = Literal["per-shape", "sequential"]
 PROTOCOLS: tuple[str, ...] = ("per-shape", "sequential")

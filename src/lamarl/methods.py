@@ -116,10 +116,17 @@ def resolve(name: str, bundle=None) -> tuple[Callable, object | None]:
             bundle = load_bundle("paper")
         controller = make_controller(name, bundle)
         return (lambda task: controller), None
-    from lamarl.learn.policy_file import ActorController, load_policy_file, resolve_policy
+    from lamarl.learn.policy_file import SHIPPED, ActorController, UnknownPolicy, load_policy_file, resolve_policy
     from lamarl.tasks.assembly import AssemblyConfig
 
-    actor, header = load_policy_file(resolve_policy(name))
+    try:
+        path = resolve_policy(name)
+    except UnknownPolicy:
+        raise ConfigError(
+            f"unknown method {name!r}: neither a controller ({', '.join(CONTROLLERS)}), a shipped policy "
+            f"({', '.join(SHIPPED)}), a run directory nor a policy file"
+        ) from None
+    actor, header = load_policy_file(path)
     controller = ActorController(actor)
     task = AssemblyConfig.model_validate(header["task"])  # evaluated at its area, not a training curriculum's
     return (lambda task: controller), task.model_copy(update={"areas": None})

@@ -23,10 +23,12 @@ from typing import Literal
 
 import numpy as np
 
-from lamarl.errors import InfeasibleShape, ShapeError
+from lamarl.errors import ConfigError, ImageTooCoarse, InfeasibleShape, ShapeError
 
 LETTERS = tuple("ABCDEFGHIJKLMNOPQRSTUVWXYZ")
 BUILTIN_SHAPES = LETTERS + ("plus",)
+#: the digits, drawn like the letters; no table reports them, so reflection validates on them
+DIGITS = tuple("0123456789")
 DEFAULT_AREA = 1.6  # m^2 of cells under scaling="area"
 DEFAULT_HEIGHT = 2.2  # m, span of cell centres under scaling="height" (authors)
 DEFAULT_CELL_SIZE = 0.056  # m, approximate l_cell
@@ -65,6 +67,8 @@ class Region:
 
     def max_robots(self, r_avoid: float) -> int:
         """Largest swarm that satisfies ``4 n r_avoid^2 <= n_cell l_cell^2``."""
+        if not r_avoid > 0:  # nan too
+            raise ConfigError(f"r_avoid must be a positive radius (m), got {r_avoid}")
         return int(math.floor(self.area / (4.0 * r_avoid**2) + 1e-9))
 
     def check_feasible(self, n_robots: int, r_avoid: float) -> None:
@@ -83,6 +87,8 @@ class Region:
         Mean-shift's equality ``n_cell l_cell^2 = n_robot * pi * r_avoid^2`` (docs/meanshift.md#equality-condition, whose
         ``r_avoid`` is the collision *distance*, i.e. twice the paper's radius).
         """
+        if n_robots < 1:
+            raise ConfigError(f"the swarm needs at least one robot, got {n_robots}")
         return math.sqrt(self.area / (n_robots * math.pi))
 
 
@@ -139,8 +145,10 @@ def region_from_mask(
         raise ShapeError(f"shape {name!r}: the image has no dark (inside) pixel")
     if mask.all():
         raise ShapeError(f"shape {name!r}: the image is dark everywhere; no shape boundary to find")
-    if cell_size <= 0 or area <= 0 or height <= 0:
-        raise ShapeError(f"shape {name!r}: cell_size, area and height must be positive")
+    if not (cell_size > 0 and area > 0 and height > 0):  # nan too
+        raise ShapeError(
+            f"shape {name!r}: cell_size, area and height must be positive, got {cell_size}, {area}, {height}"
+        )
     rows_any = np.flatnonzero(mask.any(1))
     cols_any = np.flatnonzero(mask.any(0))
     crop = mask[rows_any[0] : rows_any[-1] + 1, cols_any[0] : cols_any[-1] + 1]
@@ -152,10 +160,15 @@ def region_from_mask(
     else:
         raise ShapeError(f"unknown scaling {scaling!r}; choose 'area' or 'height'")
     block = cell_size / m_per_px
-    if block < 1.0:
-        raise ShapeError(
+    if block < 1.0:  # a cell smaller than a pixel
+        limit = (
+            f"larger than {cell_size**2 * int(crop.sum()):.4g} m^2"
+            if scaling == "area"
+            else f"higher than {cell_size * crop.shape[0]:.4g} m"
+        )
+        raise ImageTooCoarse(
             f"shape {name!r}: the image ({crop.shape[1]}x{crop.shape[0]} px) is too coarse for cells of "
-            f"{cell_size} m; use a larger image or a larger cell_size"
+            f"{cell_size:g} m in a shape {limit}: give a smaller shape, larger cells or an image of more pixels"
         )
     grid = _full_cells(crop, block)
     if not grid.any():
@@ -249,15 +262,26 @@ def load_mask(path: str | Path, threshold: float | None = None) -> np.ndarray:
     return gray <= t
 
 
+def _mask_of(name: str) -> tuple[np.ndarray, str]:
+    """The mask and label of a built-in shape or an image path."""
+    if name == "plus" or name == "+":
+        return _plus_mask(), "plus"
+    if len(name) == 1 and (name.upper() in LETTERS or name in DIGITS):
+        return _glyph_mask(name.upper()), name.upper()
+    return load_mask(name), Path(name).name
+
+
 @lru_cache(maxsize=256)
 def _cached_region(name: str, scaling: Scaling, area: float, height: float, cell_size: float) -> Region:
-    if name == "plus" or name == "+":
-        mask, label = _plus_mask(), "plus"
-    elif len(name) == 1 and name.upper() in LETTERS:
-        mask, label = _glyph_mask(name.upper()), name.upper()
-    else:
-        mask, label = load_mask(name), Path(name).name
+    mask, label = _mask_of(name)
     return region_from_mask(mask, label, scaling=scaling, area=area, height=height, cell_size=cell_size)
+
+
+def resolvable_area(name: str, cell_size: float) -> float:
+    """The largest area (m^2, ``scaling="area"``) at which a shape's image still resolves cells of
+    ``cell_size`` metres, a pixel per cell at least (beyond it :func:`region_from_mask` raises
+    :class:`ImageTooCoarse`)."""
+    return cell_size**2 * int(_mask_of(name)[0].sum())
 
 
 def get_shape(
@@ -268,13 +292,15 @@ def get_shape(
     height: float = DEFAULT_HEIGHT,
     cell_size: float = DEFAULT_CELL_SIZE,
 ) -> Region:
-    """A built-in shape (``"A"``..``"Z"``, ``"plus"``) or an image path, discretised (cached)."""
-    builtin = name in ("plus", "+") or (len(name) == 1 and name.isalpha())
+    """A built-in shape (``"A"``..``"Z"``, ``"plus"``, the digits ``"0"``..``"9"``) or an image path,
+    discretised (cached)."""
+    builtin = name in ("plus", "+") or (len(name) == 1 and (name.isalpha() or name in DIGITS))
     if not builtin and not Path(name).exists():
         if Path(name).suffix or "/" in name:  # meant as a file
             raise ShapeError(f"shape image {name!r} does not exist")
         raise ShapeError(
-            f"unknown shape {name!r}: neither a built-in shape ({', '.join(BUILTIN_SHAPES)}) nor an image file"
+            f"unknown shape {name!r}: neither a built-in shape ({', '.join(BUILTIN_SHAPES)}, or a digit 0-9) nor an "
+            "image file"
         )
     key = name if builtin else str(Path(name).resolve())
     return _cached_region(key, scaling, float(area), float(height), float(cell_size))

@@ -1,4 +1,4 @@
-"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, export, generate, demo, experiment.
+"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, export, generate, reflect, demo, experiment.
 
 Every command has ``--help``; user errors print one line (``error: ...``) and exit with code 2;
 ``--json`` prints exactly one JSON document on stdout (progress goes to stderr).
@@ -19,13 +19,26 @@ app = typer.Typer(
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,  # help texts are plain: `pip install 'lamarl[video]'` and [robots, 2] stay as written
 )
 
 
 def _register_all() -> None:
-    from lamarl.cli import demo, evaluate, experiment, experts, export, functions, generate, shapes, simulate, train
+    from lamarl.cli import (
+        demo,
+        evaluate,
+        experiment,
+        experts,
+        export,
+        functions,
+        generate,
+        reflect,
+        shapes,
+        simulate,
+        train,
+    )
 
-    for command in (shapes, simulate, functions, experts, train, evaluate, export, generate, demo, experiment):
+    for command in (shapes, simulate, functions, experts, train, evaluate, export, generate, reflect, demo, experiment):
         command.register(app)
 
 

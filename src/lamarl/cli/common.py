@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import torch
 import typer
-from rich.console import Console
+from rich import box
+from rich.console import Console, Group
 from rich.table import Table
+from rich.text import Text
 
 from lamarl.device import resolve_device
 from lamarl.errors import ConfigError, validation_message
-from lamarl.tables import result_rows
+from lamarl.tables import legend, result_rows
 from lamarl.tasks.assembly import AssemblyConfig
 
 stderr = Console(stderr=True)
@@ -34,6 +37,59 @@ SettingOpt = typer.Option(
     "--setting",
     help="simulation | real-robots (the paper's 8 robots: collision distance 0.5 m, r_sense 0.9 m); sizes keep the density",
 )
+
+
+def shapes_option(default: str | None, what: str = "target shapes") -> typer.models.OptionInfo:
+    """``--shapes R,L`` and ``--shape R --shape L``, one meaning on every command: each value is a comma list
+    (``A..Z`` expands; image files allowed), and repeated values append."""
+    return typer.Option(
+        [default] if default else None,
+        "--shapes",
+        "--shape",
+        help=f"{what}: a comma list (A..Z expands, image files allowed), or the option repeated",
+    )
+
+
+def shape_names(values: list[str] | None) -> list[str]:
+    """The shapes of a :func:`shapes_option` (its values joined, then expanded)."""
+    from lamarl.shapes import parse_shape_list
+
+    return parse_shape_list(",".join(values or ()))
+
+
+def parse_set(items: list[str]) -> tuple[dict, dict]:
+    """``--set key=value`` pairs -> (TrainConfig fields, task fields); values are JSON or plain strings."""
+    top, task = {}, {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key.startswith("task."):
+            task[key[5:]] = value
+        else:
+            top[key] = value
+    return top, task
+
+
+def check_media(png: Path | None, gif: Path | None, mp4: Path | None) -> None:
+    """``--png`` / ``--gif`` / ``--mp4`` checked before the run whose table they would otherwise lose: the
+    suffix, the path, and the MP4 writer (the ``video`` extra)."""
+    from lamarl.errors import check_output
+
+    for path, flag, suffix in ((png, "--png", ".png"), (gif, "--gif", ".gif"), (mp4, "--mp4", ".mp4")):
+        if path is None:
+            continue
+        if path.suffix.lower() != suffix:
+            raise ConfigError(f"{flag} path must end in {suffix}, got {path.name!r}")
+        check_output(path, flag)
+    if mp4 is not None:
+        from lamarl.viz import require_video_writer
+
+        require_video_writer()
 
 
 def swarm_fields(setting: str | None, robots: int | None, r_avoid: float | None, r_sense: float | None) -> dict:
@@ -73,12 +129,13 @@ def emit_json(doc: dict) -> None:
     sys.stdout.write(json.dumps(doc, indent=2, default=float) + "\n")
 
 
-def results_table(title: str, results: list, show_reward: bool = False) -> Table:
-    """M1 / M2 as mean (std) and collisions per step, like the paper's Table I."""
-    header, rows = result_rows(results, show_reward)
-    table = Table(title=title)
+def results_table(title: str, results: list, show_reward: bool = False) -> Group:
+    """M1 / M2 as mean (std) and collisions per step, like the paper's Table I, within 80 columns: short
+    headers, each mean above its (std), no vertical rules; the legend below it."""
+    header, rows = result_rows(results, show_reward, terminal=True)
+    table = Table(title=title, box=box.SIMPLE_HEAD, show_edge=False, collapse_padding=True, pad_edge=False)
     for col in header:
-        table.add_column(col, justify="right")
+        table.add_column(col, justify="right", no_wrap=True)
     for row in rows:
         table.add_row(*row)
-    return table
+    return Group(table, Text(legend(results), style="dim"))

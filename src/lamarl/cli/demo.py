@@ -9,8 +9,12 @@ import typer
 from rich.console import Console
 
 from lamarl.cli.common import JsonOpt, SeedOpt, emit_json, results_table, set_threads, stderr, task_config
+from lamarl.errors import check_output
 from lamarl.runs import default_run_dir
-from lamarl.tables import markdown, result_rows
+from lamarl.tables import results_markdown
+
+#: the methods' names in the figure
+LABELS = {"meanshift": "Mean-shift", "lamarl": "LAMARL (shipped policy)"}
 
 
 def demo(
@@ -24,17 +28,20 @@ def demo(
     json_out: bool = JsonOpt,
 ) -> None:
     """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift and the shipped LAMARL
-    policy assemble the letters L-A-M-A-R-L in turn; writes trajectory PNGs, GIFs and a metrics table
-    into a run directory."""
+    policy assemble the letters L-A-M-A-R-L in turn; writes trajectories.png (a row per method, the
+    paper's Fig. 5), a trajectory PNG and GIF per method and a metrics table into a run directory."""
     from lamarl.evaluate import evaluate_sequence
     from lamarl.learn.policy_file import SHIPPED_POLICY
     from lamarl.methods import resolve
     from lamarl.provenance import machine
-    from lamarl.viz import write_media
+    from lamarl.viz import assembly_title, plot_assembly_grid, require_video_writer, trajectory_row, write_media
 
+    if mp4:
+        require_video_writer()
     set_threads("cpu")
     shapes = list("LAMARL")  # the swarm spells the project name
     directory = out or default_run_dir("assembly", "demo", seed)
+    check_output(directory, "--out", directory=True)
     directory.mkdir(parents=True, exist_ok=True)
     methods = {"meanshift": (resolve("meanshift")[0], task_config(30, 0.1, 0.4, "area"))}
     if SHIPPED_POLICY.is_file():
@@ -45,6 +52,7 @@ def demo(
     doc = {"command": command, "run_dir": str(directory), "shapes": shapes, "methods": {}, "media": []}
     report = [f"Produced by `{command}` on {machine()} (30 robots, {steps} steps per shape, shapes in sequence).\n"]
     console = Console(stderr=json_out)
+    rows = []
     for name, (make, config) in methods.items():
         stderr.print(f"[demo] {name}: shapes {' -> '.join(shapes)}")
         results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
@@ -58,10 +66,16 @@ def demo(
             title=name,
             fps=fps,
             size=size,
+            results=results,
+            seed=seed,
         )
+        rows.append(trajectory_row(LABELS[name], [(run, task.regions)], steps, config.r_avoid, results))
         doc["methods"][name] = [r.to_dict() for r in results]
-        report.append(f"## {name}\n\n{markdown(*result_rows(results))}")
+        report.append(f"## {name}\n\n{results_markdown(results)}")
         console.print(results_table(name, results))
+    title = assembly_title([row.name for row in rows], shapes, steps, sequential=True, seed=seed)
+    doc["figure"] = str(plot_assembly_grid(rows, directory / "trajectories.png", title=title))
+    doc["media"].append(doc["figure"])
     (directory / "metrics.md").write_text("\n".join(report))
     (directory / "metrics.json").write_text(json.dumps(doc, indent=2))
     if json_out:

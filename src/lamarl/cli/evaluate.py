@@ -12,9 +12,12 @@ from lamarl.cli.common import (
     DeviceOpt,
     JsonOpt,
     SeedOpt,
+    check_media,
     emit_json,
     results_table,
     set_threads,
+    shape_names,
+    shapes_option,
     stderr,
     swarm_fields,
 )
@@ -31,7 +34,7 @@ def evaluate(
         None, "--controller", help=f"evaluate a controller instead: {choices(CONTROLLERS)}"
     ),
     functions: str | None = typer.Option(None, "--functions", help="bundle for --controller prior (and mean reward)"),
-    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands; image files allowed"),
+    shapes: list[str] = shapes_option("A..Z,plus"),
     protocol: str = typer.Option(
         "per-shape",
         "--protocol",
@@ -60,15 +63,17 @@ def evaluate(
     """The paper's table for one method: M1 / M2 mean (std) and colliding pairs per step, shape by shape."""
     from lamarl.evaluate import PROTOCOLS, average_row, evaluate_sequence, evaluate_shapes
     from lamarl.methods import resolve
-    from lamarl.shapes import parse_shape_list
     from lamarl.tasks.assembly import AssemblyConfig
     from lamarl.viz import write_media
 
     set_threads(device)
+    if policy == "" or controller == "":
+        raise ConfigError("an empty name: give a POLICY (run dir, file or 'shipped') or --controller NAME")
     if (policy is None) == (controller is None):
         raise ConfigError("give either a POLICY (run dir, file or 'shipped') or --controller, not both or neither")
     if protocol not in PROTOCOLS:
         raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    check_media(png, gif, mp4)
     bundle = None
     if functions is not None:
         from lamarl.functions.bundle import load_bundle
@@ -81,7 +86,7 @@ def evaluate(
         task_cfg = task_cfg.with_swarm(**swarm_fields(setting, robots, None, None))
     if area is not None:
         task_cfg = task_cfg.model_copy(update={"area": area})
-    names = parse_shape_list(shapes)
+    names = shape_names(shapes)
     task_cfg.check_shapes(names)
     record = bool(png or gif or mp4)
     reward_fn = bundle.reward if bundle is not None else None
@@ -131,6 +136,8 @@ def evaluate(
             fps=fps,
             size=size,
             arena_half=task_cfg.physics.arena_half,
+            results=results,
+            seed=seed,
         )
         if record
         else []

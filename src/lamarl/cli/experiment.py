@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
 
-from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr
+from lamarl.cli.common import JsonOpt, emit_json, set_threads, shape_names, shapes_option, stderr
 from lamarl.cli.generate import (
     BaseUrlOpt,
     CacheDirOpt,
@@ -21,7 +22,7 @@ from lamarl.cli.generate import (
     TemperatureOpt,
     TimeoutOpt,
 )
-from lamarl.errors import ConfigError
+from lamarl.errors import ConfigError, check_output
 from lamarl.runs import default_run_dir
 
 WorkersOpt = typer.Option(1, "--workers", min=1, help="independent runs at once, on a local process pool")
@@ -73,10 +74,15 @@ def prompt_ablation(
 
     Exits with code 1 when trials were lost (server errors, time budgets): the table is written, and a
     rerun fills the lost trials in."""
+    from lamarl.cli.generate import check_llm_options
     from lamarl.cli.progress import LLMProgress
     from lamarl.experiments.prompt_ablation import AblationConfig, run_prompt_ablation
     from lamarl.llm.recording import open_client
 
+    check_llm_options(base_url, out, cache_dir)
+    for flag, price in (("--price-prompt", price_prompt), ("--price-completion", price_completion)):
+        if price is not None and not 0 <= price < math.inf:
+            raise ConfigError(f"{flag} must be a price of 0 or more (USD per million tokens), got {price}")
     config = AblationConfig(
         model=model or "",
         trials=trials,
@@ -134,7 +140,7 @@ def compare_methods(
         "--methods",
         help="comma list: meanshift, rule, random, prior, shipped, a run dir or a policy file",
     ),
-    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
+    shapes: list[str] = shapes_option("A..Z,plus"),
     protocol: str = typer.Option(
         "per-shape", "--protocol", help="per-shape | sequential (one swarm, the shapes in turn)"
     ),
@@ -162,14 +168,18 @@ def compare_methods(
         raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from lamarl.experiments.compare import compare, write_report
-    from lamarl.shapes import parse_shape_list
+    from lamarl.experiments.compare import evaluate_methods, resolve_methods, write_report
 
-    names = parse_shape_list(shapes)
-    method_list = [m.strip() for m in methods.split(",") if m.strip()]
+    names = _shapes(shapes)
+    method_list = _names(methods, "--methods")
     directory = out or default_run_dir("assembly", "compare", seed)
+    check_output(directory, "-o/--out", directory=True)
+    if fig5 is not None:
+        check_output(fig5, "--fig5")
+    figure = _shapes(figure_shapes)
+    resolved = resolve_methods(method_list, names)
     command = (
-        f"lamarl experiment compare --methods {','.join(method_list)} --shapes {shapes} --protocol {protocol} "
+        f"lamarl experiment compare --methods {','.join(method_list)} --shapes {','.join(shapes)} --protocol {protocol} "
         f"--steps {steps} --seed {seed} --envs {envs} --threads {threads}"
     )
     with Progress(
@@ -181,8 +191,8 @@ def compare_methods(
         console=stderr,
     ) as bar:
         job = bar.add_task("compare", total=len(names) * len(method_list), what="")
-        table = compare(
-            method_list,
+        table = evaluate_methods(
+            resolved,
             names,
             protocol=protocol,
             steps=steps,
@@ -194,7 +204,7 @@ def compare_methods(
     if fig5 is not None:
         from lamarl.experiments.table1 import draw_fig5
 
-        draw_fig5({m: m for m in method_list}, parse_shape_list(figure_shapes), steps, seed, fig5)
+        draw_fig5({m: m for m in method_list}, figure, steps, seed, fig5)
     if json_out:
         emit_json(
             {
@@ -216,7 +226,7 @@ def table1(
         "lamarl,meanshift,mdr,airl", "--methods", help="trainable methods, controllers or policies"
     ),
     seeds: str = typer.Option("0,1,2", "--seeds", help="comma list of seeds"),
-    shapes: str = typer.Option("A..Z,plus", "--shapes", help="comma list; A..Z expands"),
+    shapes: list[str] = shapes_option("A..Z,plus"),
     protocol: str = typer.Option("sequential", "--protocol", help="sequential (the paper's) | per-shape"),
     episodes: int = typer.Option(3000, "--episodes", min=1, help="training budget per trained method and seed"),
     envs: int = typer.Option(8, "--envs", min=1, help="parallel environments in training"),
@@ -232,26 +242,23 @@ def table1(
     json_out: bool = JsonOpt,
 ) -> None:
     """Table I: every method on every shape from the same starts, over seeds, trained where needed; Fig. 5."""
-    from lamarl.cli.train import _parse_set
     from lamarl.experiments.table1 import Table1Config, run_table1
-    from lamarl.shapes import parse_shape_list
 
     set_threads("cpu", threads)
-    train, task_fields = _parse_set(settings)
-    if task_fields:
-        raise ConfigError("table1 --set takes TrainConfig fields only (no task.KEY)")
+    train = _train_settings(settings, "table1")
     seed_list = _seed_list(seeds)
+    check_output(out, "-o/--out", directory=True)
     cfg = Table1Config(
-        methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
+        methods=tuple(_names(methods, "--methods")),
         seeds=seed_list,
-        shapes=tuple(parse_shape_list(shapes)),
+        shapes=tuple(_shapes(shapes)),
         protocol=protocol,
         steps=steps,
         episodes=episodes,
         envs=envs,
         expert_pairs=expert_pairs,
         train=train,
-        figure_shapes=tuple(parse_shape_list(figure_shapes)) if figure_shapes else None,
+        figure_shapes=tuple(_shapes(figure_shapes)) if figure_shapes is not None else None,
     )
     doc = run_table1(
         cfg,
@@ -278,7 +285,7 @@ def table1(
 @experiment_app.command("prior-ablation")
 def prior_ablation(
     out: Path = typer.Option(..., "-o", "--out", help="experiment directory (rerun the command to resume it)"),
-    shapes: str = typer.Option("A..Z", "--shapes", help="comma list; A..Z expands"),
+    shapes: list[str] = shapes_option("A..Z"),
     seeds: str = typer.Option("0,1,2", "--seeds", help="comma list of seeds"),
     episodes: int = typer.Option(3000, "--episodes", min=1, help="training episodes per arm and seed"),
     eval_every: int = typer.Option(100, "--eval-every", min=1, help="evaluate M2 on every shape every K episodes"),
@@ -294,16 +301,13 @@ def prior_ablation(
     json_out: bool = JsonOpt,
 ) -> None:
     """Ablation 1 (Fig. 6): with and without the prior, M2 per shape over training, sample efficiency SE."""
-    from lamarl.cli.train import _parse_set
     from lamarl.experiments.prior_ablation import PriorAblationConfig, run_prior_ablation
-    from lamarl.shapes import parse_shape_list
 
     set_threads("cpu", threads)
-    train, task_fields = _parse_set(settings)
-    if task_fields:
-        raise ConfigError("prior-ablation --set takes TrainConfig fields only (no task.KEY)")
+    train = _train_settings(settings, "prior-ablation")
+    check_output(out, "-o/--out", directory=True)
     cfg = PriorAblationConfig(
-        shapes=tuple(parse_shape_list(shapes)),
+        shapes=tuple(_shapes(shapes)),
         seeds=_seed_list(seeds),
         episodes=episodes,
         eval_every=eval_every,
@@ -337,6 +341,36 @@ def prior_ablation(
         typer.echo((out / "table.md").read_text())
 
 
+def _names(value: str, option: str) -> list[str]:
+    """A comma list of names, none of them empty."""
+    names = [name.strip() for name in value.split(",")]
+    if not all(names):
+        raise ConfigError(f"{option} must be a comma list of names, got {value!r}")
+    return names
+
+
+def _shapes(value: str | list[str]) -> list[str]:
+    """Shapes (a comma list, or a shapes option's values), each loaded at the default task's size (a misspelt
+    one fails before any run)."""
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    names = shape_names([value] if isinstance(value, str) else value)
+    AssemblyConfig().check_shapes(names)
+    return names
+
+
+def _train_settings(settings: list[str], command: str) -> dict:
+    """``--set KEY=VALUE`` TrainConfig fields for every run, validated now rather than when the runs start."""
+    from lamarl.cli.common import parse_set
+    from lamarl.learn.config import TrainConfig
+
+    train, task_fields = parse_set(settings)
+    if task_fields:
+        raise ConfigError(f"{command} --set takes TrainConfig fields only (no task.KEY)")
+    TrainConfig(**train)
+    return train
+
+
 def _seed_list(seeds: str) -> tuple[int, ...]:
     try:
         values = tuple(int(x) for x in seeds.split(",") if x.strip())
@@ -358,6 +392,7 @@ def report(
     """One markdown page of results: Table I, Fig. 5, Fig. 6 and SE, Table II, with commands and machines."""
     from lamarl.experiments.report import kind_of, write_report
 
+    check_output(out, "-o/--out", directory=True)
     page = write_report(directories, out)
     if json_out:
         emit_json({"page": str(page), "sections": {str(d): kind_of(d) for d in directories}})
@@ -370,12 +405,14 @@ def curves(
     runs: list[Path] = typer.Argument(..., help="training run directories (each with eval.csv)"),
     out: Path = typer.Option(..., "-o", "--out", help="output PNG"),
     labels: str | None = typer.Option(None, "--labels", help="comma list of names, one per run"),
+    json_out: bool = JsonOpt,
 ) -> None:
     """Learning curves of several runs on one figure (e.g. with / without the prior: the paper's Fig. 6)."""
     from lamarl.learn.run_log import read_eval_log
     from lamarl.viz import plot_curves
 
-    names = [x.strip() for x in labels.split(",")] if labels else [r.name for r in runs]
+    check_output(out, "-o/--out")
+    names = _names(labels, "--labels") if labels is not None else [r.name for r in runs]
     if len(names) != len(runs):
         raise ConfigError(f"--labels names {len(names)} runs but {len(runs)} were given")
     panels: dict[str, dict[str, list[float]]] = {
@@ -392,6 +429,9 @@ def curves(
         panels["mean M1 over eval shapes"][name] = [r["mean/m1"] for r in rows]
         panels["colliding pairs (mean over eval shapes)"][name] = [r["mean/collisions"] for r in rows]
     plot_curves(xs, panels, out, "training episode")
+    if json_out:
+        emit_json({"png": str(out), "runs": [str(r) for r in runs], "labels": names, "episodes": xs, "panels": panels})
+        return
     typer.echo(f"wrote {out}")
 
 

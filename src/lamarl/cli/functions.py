@@ -35,20 +35,27 @@ def list_bundles(json_out: bool = JsonOpt) -> None:
     if json_out:
         emit_json({"bundles": rows})
         return
+    width = max(len(r["name"]) for r in rows)
     for r in rows:
         kind = "prior + reward" if r["has_prior"] else "reward only"
-        typer.echo(f"{r['name']:12s} {r['mode']:8s} {kind:15s} {r['source']}")
+        typer.echo(f"{r['name']:{width}s} {r['mode']:8s} {kind:15s} {r['source']}")
 
 
 @functions_app.command("new")
 def new(
     directory: Path = typer.Argument(..., help="new bundle directory"),
     source: str = typer.Option("paper", "--from", help="bundle to copy (a bundled name or a directory)"),
+    json_out: bool = JsonOpt,
 ) -> None:
     """Copy a bundle to start writing your own functions."""
+    from lamarl.errors import check_output
     from lamarl.functions.bundle import copy_bundle
 
+    check_output(directory, "DIRECTORY", directory=True)
     path = copy_bundle(source, directory)
+    if json_out:
+        emit_json({"directory": str(path), "from": source, "files": sorted(f.name for f in path.iterdir())})
+        return
     typer.echo(f"created {path} from {source}; edit policy.py / reward.py, then: lamarl functions check {path}")
 
 
@@ -60,8 +67,9 @@ def check(
     json_out: bool = JsonOpt,
 ) -> None:
     """Validate a bundle (static checks + sandboxed run on sampled states); exit 0 only if it passes."""
-    from lamarl.functions.bundle import check_bundle
+    from lamarl.functions.bundle import check_bundle, resolve_bundle
 
+    resolve_bundle(bundle)  # no such bundle is a wrong argument (exit 2), not a failed check (exit 1)
     verdict = check_bundle(bundle, n_states=states, seed=seed)
     if json_out:
         emit_json(verdict.to_dict())

@@ -26,6 +26,12 @@ BaseUrlOpt = typer.Option(
     "--base-url",
     help="OpenAI-compatible endpoint, e.g. http://localhost:8000/v1 (default $OPENAI_BASE_URL, else OpenAI)",
 )
+AnswerDirOpt = typer.Option(
+    None,
+    "--answer-dir",
+    help="no server: write each request to DIR/request-N.md (and .json) and wait for DIR/reply-N.md, "
+    "for a model behind a chat window or a person (waits as long as --max-seconds allows)",
+)
 ReplayOpt = typer.Option(False, "--replay", help="answer every request from the cache (offline); a miss is an error")
 CacheDirOpt = typer.Option(None, "--cache-dir", help="reply cache (default <out>/llm/cache)")
 TimeoutOpt = typer.Option(
@@ -51,6 +57,7 @@ LLMSeedOpt = typer.Option(0, "--seed", min=0, help="sampling seed sent to the se
 def generate(
     task: str = typer.Option("assembly", "--task", help="task definition (lamarl.llm.tasks)"),
     base_url: str | None = BaseUrlOpt,
+    answer_dir: Path | None = AnswerDirOpt,
     model: str | None = ModelOpt,
     out: Path | None = typer.Option(
         None, "-o", "--out", help="bundle directory (default runs/<task>__generate__<sample>__<time>)"
@@ -87,6 +94,7 @@ def generate(
     from lamarl.llm.recording import open_client
     from lamarl.llm.tasks import get_task
 
+    check_llm_options(base_url, out, cache_dir, answer_dir)
     definition = get_task(task)
     options = GenerationOptions(
         protocol=protocol,
@@ -108,6 +116,7 @@ def generate(
             model or "",
             out,
             base_url=base_url,
+            answer_dir=answer_dir,
             timeout_s=timeout,
             replay=replay,
             cache_dir=cache_dir,
@@ -152,6 +161,27 @@ def generate(
         raise GenerationFailed(
             f"{describe_stage(result.stage)}: {result.failure} (transcript: {result.transcript}; log: {client.log_path})"
         )
+
+
+def check_llm_options(
+    base_url: str | None, out: Path | None, cache_dir: Path | None, answer_dir: Path | None = None
+) -> None:
+    """The server's address and the folders a generation writes, refused before any request rather than
+    after the first reply."""
+    from lamarl.errors import ConfigError, check_output
+    from lamarl.llm.client import check_base_url
+
+    if answer_dir is not None:
+        if base_url is not None:
+            raise ConfigError("give either --base-url (a server) or --answer-dir (replies written to files), not both")
+        check_output(answer_dir, "--answer-dir", directory=True)
+
+    if base_url is not None:
+        check_base_url(base_url)
+    if out is not None:
+        check_output(out, "-o/--out", directory=True)
+    if cache_dir is not None:
+        check_output(cache_dir, "--cache-dir", directory=True)
 
 
 def describe_stage(tag: str | None) -> str:

@@ -85,12 +85,19 @@ def render(
     robots: int = RobotsOpt,
     scaling: str = ScalingOpt,
     cell_size: float = CellOpt,
+    json_out: bool = JsonOpt,
 ) -> None:
     """Draw the discretised shape (cells) to a PNG."""
+    from lamarl.errors import check_output
     from lamarl.viz import render_region
 
+    check_output(out, "-o/--out")
+    data = _info(shape, r_avoid, robots, scaling, cell_size)
     region = get_shape(shape, scaling=scaling, cell_size=cell_size)
     render_region(region, out, r_avoid=r_avoid, n_robots=robots)
+    if json_out:
+        emit_json({**data, "png": str(out)})
+        return
     typer.echo(f"wrote {out}")
 
 

@@ -17,13 +17,15 @@ from lamarl.cli.common import (
     SwarmRAvoidOpt,
     SwarmRobotsOpt,
     SwarmRSenseOpt,
+    check_media,
     emit_json,
     results_table,
     set_threads,
+    shape_names,
+    shapes_option,
     stderr,
     task_config,
 )
-from lamarl.errors import ConfigError
 from lamarl.methods import CONTROLLERS, choices
 
 
@@ -78,7 +80,7 @@ def run_sequence(
 
 def simulate(
     controller: str = typer.Option("meanshift", "--controller", help=choices(CONTROLLERS)),
-    shape: list[str] = typer.Option(["R"], "--shape", help="target shape; repeat for a sequence (Fig. 5)"),
+    shape: list[str] = shapes_option("R", "target shapes, assembled in turn (Fig. 5)"),
     robots: int | None = SwarmRobotsOpt,
     r_avoid: float | None = SwarmRAvoidOpt,
     r_sense: float | None = SwarmRSenseOpt,
@@ -107,14 +109,12 @@ def simulate(
     from lamarl.viz import write_media
 
     set_threads(device)
-    if gif and gif.suffix.lower() != ".gif":
-        raise ConfigError(f"--gif path must end in .gif, got {gif.name!r}")
-    if mp4 and mp4.suffix.lower() != ".mp4":
-        raise ConfigError(f"--mp4 path must end in .mp4, got {mp4.name!r}")
+    check_media(png, gif, mp4)
+    shapes = shape_names(shape)
     config = task_config(robots, r_avoid, r_sense, scaling, setting, obs_layout=obs_layout, area=area)
     results, run, task = run_sequence(
         controller,
-        list(shape),
+        shapes,
         config,
         steps=steps,
         seed=seed,
@@ -135,11 +135,13 @@ def simulate(
             fps=fps,
             size=size,
             arena_half=config.physics.arena_half,
+            results=results,
+            seed=seed,
         )
         if (gif or mp4 or png)
         else []
     )
-    total_steps = steps * len(shape)
+    total_steps = steps * len(shapes)
     speed = config.n_robots * envs * total_steps / max(run.sim_seconds, 1e-9)
     if json_out:
         emit_json(

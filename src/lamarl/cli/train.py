@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -10,7 +9,16 @@ import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from lamarl.cli.common import JsonOpt, emit_json, set_threads, stderr, swarm_fields
+from lamarl.cli.common import (
+    JsonOpt,
+    emit_json,
+    parse_set,
+    set_threads,
+    shape_names,
+    shapes_option,
+    stderr,
+    swarm_fields,
+)
 from lamarl.device import has_native_bf16
 from lamarl.errors import ConfigError, validation_message
 from lamarl.runs import default_run_dir
@@ -93,24 +101,6 @@ def write_learning_curves(directory: Path) -> Path | None:
     return plot_curves(episodes, panels, directory / "learning_curves.png", "training episode")
 
 
-def _parse_set(items: list[str]) -> tuple[dict, dict]:
-    """``--set key=value`` pairs -> (TrainConfig fields, task fields); values are JSON or plain strings."""
-    top, task = {}, {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        if key.startswith("task."):
-            task[key[5:]] = value
-        else:
-            top[key] = value
-    return top, task
-
-
 def _opt(name: str, flag: str, **kw):
     """An option whose default and help come from :class:`~lamarl.learn.config.TrainConfig` (unset: the
     config's default or the preset's value)."""
@@ -119,7 +109,27 @@ def _opt(name: str, flag: str, **kw):
     return typer.Option(None, flag, help=field_help(name), show_default=False, **kw)
 
 
+#: what ``--resume`` takes from the command line; every other setting is the run's own (its config.json)
+RESUME_TAKES = ("resume", "episodes", "threads", "log_every", "json_out")
+
+
+def _refuse_beside_resume(ctx: typer.Context) -> None:
+    """A resumed run keeps its settings: a flag it would ignore is refused rather than dropped."""
+    ignored = [
+        "/".join([p.opts[0], *p.secondary_opts])
+        for p in ctx.command.params
+        if p.name not in RESUME_TAKES and getattr(ctx.get_parameter_source(p.name), "name", None) == "COMMANDLINE"
+    ]
+    if ignored:
+        takes = ", ".join(p.opts[0] for p in ctx.command.params if p.name in RESUME_TAKES[1:])
+        raise ConfigError(
+            f"--resume continues a run with the settings it started with, so it cannot honour {', '.join(ignored)}; "
+            f"it takes {takes} (start a new run with --out for other settings)"
+        )
+
+
 def train(
+    ctx: typer.Context,
     method: str | None = _opt("method", "--method"),
     functions: str | None = _opt("functions", "--functions"),
     preset: str | None = _opt("preset", "--preset"),
@@ -141,9 +151,7 @@ def train(
     updates_per_episode: int | None = _opt("updates_per_episode", "--updates-per-episode", min=0),
     alpha: float | None = _opt("alpha", "--alpha", min=0.0),
     obs_layout: str | None = _opt("obs_layout", "--obs-layout"),
-    shapes: str | None = typer.Option(
-        None, "--shapes", help="training shapes: comma list of letters, plus, image files (default A..Z)"
-    ),
+    shapes: list[str] | None = shapes_option(None, "training shapes (default A..Z)"),
     robots: int | None = typer.Option(None, "--robots", min=1, help="swarm size n_robot (default 30)"),
     setting: str | None = typer.Option(
         None,
@@ -167,13 +175,15 @@ def train(
     json_out: bool = JsonOpt,
 ) -> None:
     """Train a shared-parameter MADDPG policy for shape assembly; --resume continues a run."""
+    from lamarl.errors import check_output
     from lamarl.learn.config import preset_values, read_config_file, write_config_file
     from lamarl.learn.train import TrainConfig, Trainer
-    from lamarl.shapes import LETTERS, parse_shape_list
+    from lamarl.shapes import LETTERS
     from lamarl.tasks.assembly import AssemblyConfig
 
     set_threads(device or "cpu", threads)
     if resume is not None:
+        _refuse_beside_resume(ctx)
         trainer = Trainer.resume(resume, episodes=episodes)
         stderr.print(f"resuming {resume} at episode {trainer.episode}/{trainer.cfg.episodes}")
         _warn_emulated_bf16(trainer.cfg)
@@ -200,11 +210,14 @@ def train(
         obs_layout=obs_layout,
         experts=str(experts) if experts else None,
     )
-    top, task_fields = _parse_set(settings)
+    top, task_fields = parse_set(settings)
     from_file = read_config_file(config) if config is not None else {}
     file_task = from_file.pop("task", None) or {}
     fields = {**from_file, **{k: v for k, v in given.items() if v is not None}, **top}
-    task_given = {"shapes": parse_shape_list(shapes) if shapes else None, **swarm_fields(setting, robots, None, None)}
+    task_given = {
+        "shapes": shape_names(shapes) if shapes is not None else None,
+        **swarm_fields(setting, robots, None, None),
+    }
     task_fields = {**file_task, **{k: v for k, v in task_given.items() if v is not None}, **task_fields}
     try:
         layout = fields.get("obs_layout") or preset_values(fields.get("preset", "tuned"))["obs_layout"]
@@ -221,11 +234,19 @@ def train(
         if isinstance(exc, ConfigError):
             raise
         raise ConfigError(f"invalid option {validation_message(exc)}") from None
-    directory = out or default_run_dir("assembly", cfg.method, Path(cfg.functions).name, cfg.seed)
+    source = f"experts-{Path(cfg.experts).name}" if cfg.experts else Path(cfg.functions).name  # what teaches
+    directory = out or default_run_dir("assembly", cfg.method, source, cfg.seed)
+    check_output(directory, "--out", directory=True)
+    if experts is not None and not experts.is_dir():
+        raise ConfigError(f"--experts {str(experts)!r} is no directory of demonstrations (lamarl experts collect)")
+    cfg.task.check_shapes(cfg.task.shapes)  # before the bundle's sandboxed check, which takes seconds
     trainer = Trainer(cfg, directory, unique=out is None)
     if config is not None and config.suffix.lower() != ".json":  # config.json is always there
         write_config_file(cfg, trainer.run_dir / f"config{config.suffix.lower()}")
-    stderr.print(f"training {cfg.method} ({cfg.preset} preset, bundle {cfg.functions}) -> {trainer.run_dir}")
+    taught = f"reward from the experts in {cfg.experts}" if cfg.experts else f"bundle {cfg.functions}"
+    stderr.print(f"training {cfg.method} ({cfg.preset} preset, {taught}) -> {trainer.run_dir}", markup=False)
+    for warning in trainer.warnings:
+        stderr.print(f"warning: {warning}", markup=False, highlight=False)
     _warn_emulated_bf16(cfg)
     _run(trainer, json_out, log_every)
 

@@ -11,6 +11,7 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+from lamarl.errors import ConfigError
 from lamarl.evaluate import COLUMNS, ShapeResult, average_row, evaluate_sequence, evaluate_shapes
 from lamarl.tables import markdown
 
@@ -56,8 +57,34 @@ PAPER_TABLE_I = {
 }
 
 
-def compare(
-    methods: list[str],
+#: a method resolved: its controller factory and the task it is evaluated on
+Resolved = dict[str, tuple[Callable, object]]
+
+
+def resolve_methods(methods: list[str], shapes: list[str]) -> Resolved:
+    """Every method's controller and task, with every shape loaded at that task's size: a misspelt method or
+    shape fails here, before any evaluation, not after some."""
+    from lamarl.methods import resolve
+    from lamarl.tasks.assembly import AssemblyConfig
+
+    if not methods:
+        raise ConfigError("no method to compare")
+    resolved = {}
+    for method in methods:
+        make, config = resolve(method)
+        config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
+        config.check_shapes(shapes)
+        resolved[method] = make, config
+    return resolved
+
+
+def compare(methods: list[str], shapes: list[str], **options) -> dict[str, list[ShapeResult]]:
+    """Evaluate every method on every shape in one protocol (:func:`evaluate_methods`), all resolved first."""
+    return evaluate_methods(resolve_methods(methods, shapes), shapes, **options)
+
+
+def evaluate_methods(
+    resolved: Resolved,
     shapes: list[str],
     *,
     protocol: str = "per-shape",
@@ -67,14 +94,9 @@ def compare(
     device: str = "cpu",
     progress: Callable[[str, str], None] | None = None,
 ) -> dict[str, list[ShapeResult]]:
-    """Evaluate every method on every shape in one protocol; each list ends with the ``Avg`` row."""
-    from lamarl.methods import resolve
-    from lamarl.tasks.assembly import AssemblyConfig
-
+    """Every resolved method on every shape in one protocol; each list ends with the ``Avg`` row."""
     table: dict[str, list[ShapeResult]] = {}
-    for method in methods:
-        make, config = resolve(method)
-        config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
+    for method, (make, config) in resolved.items():
         if protocol == "sequential":
             results, _, _ = evaluate_sequence(
                 make, shapes, config, steps_per_shape=steps, seed=seed, n_envs=n_envs, device=device

@@ -309,38 +309,57 @@ def _collisions(value) -> str:
 
 def plot_fig6(doc: dict, path: Path) -> Path:
     """The paper's Fig. 6: M2 against training episodes, with and without the prior, one panel per shape
-    (seed-mean lines)."""
-    import matplotlib
+    (seed-mean lines, dotted: each seed's convergence episode). What the y axis is goes in the title and a
+    short "M2" on the left panels: a sentence as the figure's y label did not fit a row or two of panels."""
+    from matplotlib.lines import Line2D
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from lamarl.viz import fit_width, plt, save_figure
 
     names = list(doc["shapes"])
     cols = min(6, len(names))
     rows = math.ceil(len(names) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.2 * rows), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(
+        rows,
+        cols,
+        figsize=(1.7 * cols + 0.4, 1.45 * rows + 0.9),
+        dpi=150,
+        squeeze=False,
+        sharex=True,
+        layout="constrained",
+    )
     for ax in axes.flat[len(names) :]:
         ax.axis("off")
-    for ax, name in zip(axes.flat, names):
-        for arm, colour in zip(ARMS, ("tab:blue", "tab:orange")):
+    colours = dict(zip(ARMS, ("tab:blue", "tab:orange")))
+    for k, (ax, name) in enumerate(zip(axes.flat, names)):
+        for arm in ARMS:
             curves = [e[arm] for e in doc["shapes"][name]["per_seed"]]
             length = min(len(c["m2"]) for c in curves)
             if length == 0:
                 continue
             xs = curves[0]["episodes"][:length]
             ys = [sum(c["m2"][i] for c in curves) / len(curves) for i in range(length)]
-            ax.plot(xs, ys, color=colour, label="with prior" if arm == "lamarl" else "without prior")
+            ax.plot(xs, ys, color=colours[arm], lw=1.0)
             for c in curves:
                 if c["converged_at"] is not None:
-                    ax.axvline(c["converged_at"], color=colour, lw=0.8, ls=":")
-        ax.set_title(name, fontsize=9)
-        ax.tick_params(labelsize=7)
+                    ax.axvline(c["converged_at"], color=colours[arm], lw=0.8, ls=":")
+        ax.set_title(name, fontsize=8, pad=2)
+        ax.tick_params(labelsize=6.5, length=2, pad=1)
         ax.grid(alpha=0.3)
-    axes.flat[0].legend(fontsize=7)
-    fig.supxlabel("training episode")
-    fig.supylabel("M2 (lower is more uniform)")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+        if k % cols == 0:
+            ax.set_ylabel("M2", fontsize=8)
+        lowest = k >= len(names) - cols  # of its column: the shared x axis is labelled there only
+        ax.xaxis.set_tick_params(labelbottom=lowest)
+        ax.set_xlabel("training episode" if lowest else "", fontsize=7)
+    legend = [
+        Line2D([], [], color=colours["lamarl"], label="with the prior (LAMARL)"),
+        Line2D([], [], color=colours["no-prior"], label="without the prior"),
+        Line2D([], [], color="grey", lw=0.8, ls=":", label="M2 converged (one line per seed)"),
+    ]
+    fig.legend(handles=legend, loc="outside lower center", ncols=min(3, cols), fontsize=7, frameon=False)
+    seeds = len(doc["config"]["seeds"])
+    title = (
+        f"Fig. 6: M2 (Voronoi variance, lower is more uniform) over training, with and without the prior, "
+        f"mean of {seeds} seed{'s' * (seeds > 1)}"
+    )
+    fig.suptitle(fit_width(title, fig, 9), fontsize=9)
+    return save_figure(fig, path)

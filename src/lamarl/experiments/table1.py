@@ -171,25 +171,17 @@ def draw_fig5(refs: dict[str, str], shapes: list[str], steps: int, seed: int, pa
     from lamarl.evaluate import evaluate_sequence
     from lamarl.methods import resolve
     from lamarl.tasks.assembly import AssemblyConfig
-    from lamarl.viz import plot_assembly_grid
+    from lamarl.viz import assembly_title, plot_assembly_grid, trajectory_row
 
-    rows, stats, segments, r_avoid = [], [], None, 0.1
+    rows = []
     for name, ref in refs.items():
         make, config = resolve(ref)
         config = (config or AssemblyConfig()).model_copy(update={"max_steps": None})
         results, run, task = evaluate_sequence(make, shapes, config, steps_per_shape=steps, seed=seed, record=True)
-        rows.append((name, run.positions[:, 0].cpu().numpy(), run.velocities[:, 0].cpu().numpy()))
-        stats.append(
-            [f"M1 {r.m1_mean:.2f}  M2 {r.m2_mean:.0f}\n{r.collisions_per_step:.2f} pairs/step" for r in results]
-        )
-        if segments is None:
-            segments = [
-                (k * steps, (k + 1) * steps, region.cells, region.l_cell, region.name)
-                for k, region in enumerate(task.regions)
-            ]
-            r_avoid = task.config.r_avoid
-    title = f"Sequential assembly, seed {seed}, {steps} steps per shape (red: colliding pairs)"
-    return plot_assembly_grid(rows, segments, stats, path, r_avoid, title=title)
+        rows.append(trajectory_row(name, [(run, task.regions)], steps, task.config.r_avoid, results))
+    names = [segment[-1] for segment in rows[0].segments]
+    title = assembly_title(list(refs), names, steps, sequential=True, seed=seed)
+    return plot_assembly_grid(rows, path, title=title)
 
 
 def t_half_width(values: list[float]) -> float | None:

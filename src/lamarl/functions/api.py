@@ -17,6 +17,7 @@ in-process at training time.
 from __future__ import annotations
 
 import inspect
+import itertools
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Literal
 
@@ -111,47 +112,65 @@ def snapshot_from_task(task: Task) -> Snapshot:
 
 
 class RobotAPI:
-    """Per-robot APIs (the paper's form), bound to one env of a snapshot."""
+    """Per-robot APIs (the paper's form), bound to one env of a snapshot.
+
+    A robot-mode function calls them several times for each of the ``E * N`` robots of a step, so
+    :meth:`bind` splits the env's arrays into per-robot rows and neighbour lists once, and a call is an index
+    and a copy (the copy keeps the snapshot, and every later call, safe from changes to what it returns)."""
 
     def __init__(self, snapshot: Snapshot, env: int = 0) -> None:
         self._s = snapshot
-        self._e = env
+        self._n = snapshot.n_robots
+        self._env: int | None = None
+        self.bind(env)
 
     def bind(self, env: int) -> None:
-        self._e = env
+        if env == self._env:
+            return
+        s, self._env = self._s, env
+        self._position, self._velocity = list(s.position[env]), list(s.velocity[env])
+        self._target_cell = list(s.target_cell[env])
+        self._in_region = s.in_region[env].tolist()
+        ids, mask = s.neighbor_ids[env].tolist(), s.neighbor_mask[env].tolist()
+        self._neighbors = [[j for j, ok in zip(row, row_mask) if ok] for row, row_mask in zip(ids, mask)]
+        self._cell_pos, self._cell_mask = s.cell_pos[env], s.cell_mask[env]
+        self._cells: np.ndarray | None = None  # every robot's cells in one array, packed on first use
+        self._cell_bounds: list[int] = []
 
     def _robot(self, robot_id) -> int:
         i = int(robot_id)
-        if not 0 <= i < self._s.n_robots:
-            raise IndexError(f"robot_id {robot_id} out of range 0..{self._s.n_robots - 1}")
+        if not 0 <= i < self._n:
+            raise IndexError(f"robot_id {robot_id} out of range 0..{self._n - 1}")
         return i
 
     def get_neighbor_id_list(self, robot_id: int) -> list[int]:
         """Ids of the robot's neighbours (at most n_hn = 6 robots within r_sense), nearest first."""
-        i = self._robot(robot_id)
-        return [int(j) for j, ok in zip(self._s.neighbor_ids[self._e, i], self._s.neighbor_mask[self._e, i]) if ok]
+        return list(self._neighbors[self._robot(robot_id)])
 
     def get_robot_position_and_velocity(self, robot_id: int) -> tuple[np.ndarray, np.ndarray]:
         """Position (m) and velocity (m/s) of a robot, each a numpy array of shape (2,).
 
         Any robot id may be asked, typically the robot itself and its neighbours."""
         i = self._robot(robot_id)
-        return self._s.position[self._e, i].copy(), self._s.velocity[self._e, i].copy()
+        return self._position[i].copy(), self._velocity[i].copy()
 
     def get_target_cell_position(self, robot_id: int) -> np.ndarray:
         """Position (2,) of the robot's target cell: the nearest cell of the target region while the robot
         is outside it, and the robot's own position once it is inside."""
-        return self._s.target_cell[self._e, self._robot(robot_id)].copy()
+        return self._target_cell[self._robot(robot_id)].copy()
 
     def is_within_target_region(self, robot_id: int) -> bool:
         """True when the robot is inside the target region (within half a cell diagonal of a cell centre)."""
-        return bool(self._s.in_region[self._e, self._robot(robot_id)])
+        return self._in_region[self._robot(robot_id)]
 
     def get_unoccupied_cells_position(self, robot_id: int) -> np.ndarray:
         """Positions (k, 2) of the unoccupied target cells the robot senses within r_sense (at most
         n_hc = 80; a cell is occupied when some robot is within r_avoid of its centre). k may be 0."""
         i = self._robot(robot_id)
-        return self._s.cell_pos[self._e, i][self._s.cell_mask[self._e, i]].copy()
+        if self._cells is None:  # robot i's cells are rows bounds[i]:bounds[i + 1], in the snapshot's order
+            self._cells = self._cell_pos[self._cell_mask]
+            self._cell_bounds = [0, *itertools.accumulate(np.count_nonzero(self._cell_mask, axis=-1).tolist())]
+        return self._cells[self._cell_bounds[i] : self._cell_bounds[i + 1]].copy()
 
 
 class BatchedAPI:

@@ -54,7 +54,7 @@ def bundled_names() -> list[str]:
 def resolve_bundle(name_or_path: str | Path) -> Path:
     """A bundled name (``paper``, ``mdr``, ...) or a directory path -> the bundle directory."""
     path = Path(name_or_path)
-    if path.is_dir():
+    if str(name_or_path) and path.is_dir():  # "" names no bundle, not the working directory
         return path
     if str(name_or_path) in bundled_names():
         return BUNDLED_DIR / str(name_or_path)
@@ -167,7 +167,7 @@ def check_bundle(
     except BundleError as exc:
         return BundleCheck(ok=False, path=str(name_or_path), mode="?", reasons=[str(exc)])
     report: CheckReport = check_functions(
-        policy, reward, meta.mode, sample_snapshots(n_states, seed, config), limits or Limits()
+        policy, reward, meta.mode, lambda: sample_snapshots(n_states, seed, config), limits or Limits()
     )
     reasons = [str(e) for e in report.errors]
     if report.ok and policy is None:

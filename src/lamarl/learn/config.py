@@ -207,6 +207,12 @@ class TrainConfig(BaseModel):
     keep_policies: bool = Field(
         False, description="also write the actor of every periodic evaluation as policies/episode_NNNNNN.pt"
     )
+    condition_every: int = Field(
+        10,
+        ge=0,
+        description="a reward that names its sub-goal conditions (reward_conditions): measure each every this many "
+        "steps of training, logged as cond/<name> in progress.csv (0: never)",
+    )
     checkpoint_every: int = Field(50, ge=1, description="checkpoint every this many episodes")
     task: AssemblyConfig | None = Field(None, description="the task; unset: the 26 letters, episode_length steps")
     experts: str | None = Field(None, description="AIRL: expert directory ('lamarl experts collect')")
@@ -297,13 +303,14 @@ def preset_values(preset: str) -> dict[str, Any]:
 
 
 def field_help(name: str) -> str:
-    """A field's description and default, for the command line's ``--help``."""
+    """A field's description and default, for the command line's ``--help``, in click's ``[default: ...]`` form
+    (the preset values beside it), so that every option shows its default one way."""
     field = TrainConfig.model_fields[name]
     extra = field.json_schema_extra or {}
     values = [f"{k}: {extra[v]}" for k, v in _PRESET_KEY.items() if v in extra and extra[v] != field.default]
     if field.default is None:
         return field.description
-    return f"{field.description} (default: {field.default}" + "".join(f"; {v}" for v in values) + ")"
+    return f"{field.description} [default: {field.default}" + "".join(f"; {v}" for v in values) + "]"
 
 
 def noise_at(cfg: TrainConfig, episode: int) -> float:

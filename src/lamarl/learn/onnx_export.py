@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -47,23 +48,31 @@ def export_onnx(policy_ref: str, out: str | Path, *, check_robots: tuple[int, ..
     example = torch.zeros(30, actor.obs_dim)
     out.parent.mkdir(parents=True, exist_ok=True)
     logging.getLogger("torch.onnx").setLevel(logging.ERROR)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            actor,
-            (example,),
-            str(out),
-            dynamo=True,
-            input_names=["obs"],
-            output_names=["action"],
-            dynamic_shapes={"obs": {0: torch.export.Dim("robots", min=1)}},
-            verbose=False,
-        )
-    model = onnx.load(str(out))
-    for key, value in metadata.items():
-        entry = model.metadata_props.add()
-        entry.key, entry.value = key, json.dumps(value)
-    onnx.save(model, str(out))
+    # the exporter may write its weights beside the graph (x.onnx.data); it writes into a scratch folder, and
+    # the saved model holds them inline, so that x.onnx is one self-contained file
+    with tempfile.TemporaryDirectory(dir=out.parent) as scratch:
+        exported = Path(scratch) / out.name
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                actor,
+                (example,),
+                str(exported),
+                dynamo=True,
+                input_names=["obs"],
+                output_names=["action"],
+                dynamic_shapes={"obs": {0: torch.export.Dim("robots", min=1)}},
+                verbose=False,
+            )
+        model = onnx.load(str(exported))
+        for key, value in metadata.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = key, json.dumps(value)
+        onnx.save(model, str(exported), save_as_external_data=False)
+        exported.replace(out)
+    stale = out.with_name(out.name + ".data")  # an earlier export's external weights: this model does not read them
+    if stale.is_file():
+        stale.unlink()
     session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     generator = torch.Generator().manual_seed(0)
     error = 0.0

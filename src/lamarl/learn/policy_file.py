@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import torch
@@ -31,6 +32,10 @@ SHIPPED = {
 
 class PolicyError(LamarlError):
     """A policy or checkpoint file is missing, corrupt or does not match the task."""
+
+
+class UnknownPolicy(PolicyError):
+    """A reference that names no shipped policy and is no path either."""
 
 
 def atomic_torch_save(obj, path: Path) -> None:
@@ -56,8 +61,18 @@ def load_policy_file(path: str | Path) -> tuple[Actor, dict]:
     path = Path(path)
     if not path.is_file():
         raise PolicyError(f"policy file {str(path)!r} does not exist")
+    # torch.save writes a zip archive; what torch.load says of anything else ("KeyError: 101") tells nothing
+    if not zipfile.is_zipfile(path):
+        raise PolicyError(
+            f"{str(path)!r} is not a lamarl policy file (a torch checkpoint written by lamarl train), or a corrupt one"
+        )
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(data, dict) or "header" not in data or "actor" not in data:
+            raise PolicyError(
+                f"{str(path)!r} is a torch file but not a lamarl policy (no header and actor weights; "
+                "lamarl train writes policy.pt)"
+            )
         header = json.loads(data["header"])
         actor = Actor(
             header["obs_dim"],
@@ -85,6 +100,11 @@ def resolve_policy(ref: str) -> Path:
             raise PolicyError(f"this installation has no {ref} policy ({SHIPPED[ref].name} missing)")
         return SHIPPED[ref]
     path = Path(ref)
+    if not ref or not (path.exists() or path.suffix or "/" in ref):  # meant as a name ("" is none, not ".")
+        raise UnknownPolicy(
+            f"unknown policy {ref!r}: neither a shipped policy ({', '.join(SHIPPED)}) "
+            "nor a run directory or policy file"
+        )
     if path.is_dir():
         if (path / "policy.pt").is_file():
             return path / "policy.pt"

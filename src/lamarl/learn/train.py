@@ -131,6 +131,7 @@ class Trainer:
         if not resuming:  # only once the inputs are known to be valid
             self.run_dir = claim_run_dir(self.run_dir, cfg.model_dump_json(indent=2), unique=unique)
         self.log = RunLog(self.run_dir)
+        self.conditions = self._condition_bundles() if cfg.condition_every else {}
         self.checkpoints = Checkpointer(self.run_dir)
         # seeding: the network initialisation uses the global generator, all sampling explicit ones
         torch.manual_seed(cfg.seed)
@@ -166,6 +167,8 @@ class Trainer:
         #: overlap_updates: the update thread running beside the rollout and its finished event, or None
         self._beside: tuple[threading.Thread, threading.Event] | None = None
         self.experts = self.discriminator = None
+        #: what the command line should tell the user before the run starts (also in events.log)
+        self.warnings: list[str] = []
         if cfg.experts:
             self._build_discriminator()
         self.loss_keys = LOSSES + (DISCRIMINATOR_LOSSES if self.discriminator is not None else ())
@@ -274,7 +277,8 @@ class Trainer:
         sigma = noise_at(cfg, self.episode)
         E, N = task.n_envs, task.config.n_robots
         total_reward = 0.0
-        for _ in range(cfg.episode_length):
+        held = dict.fromkeys(self.conditions, 0.0)
+        for step in range(cfg.episode_length):
             t0 = time.perf_counter()
             prior = self.bundle.prior_action(task) if cfg.alpha > 0 else torch.zeros(E, N, 2, device=task.device)
             t1 = time.perf_counter()
@@ -300,11 +304,25 @@ class Trainer:
             else:  # kept until the updates are done: a copy of the reward, which a bundle might reuse
                 staged.append(rows[:3] + (rows[3].clone(),) + rows[4:])
             total_reward += float(reward.mean())
+            if self.conditions and step % cfg.condition_every == 0:
+                for name, condition in self.conditions.items():
+                    held[name] += float(self._guard(f"condition {name}", condition.reward(task)).float().mean())
             obs = next_obs
             self.timing["functions"] += (t1 - t0) + (t4 - t3)
             self.timing["policy"] += t2 - t1
             self.timing["simulation"] += (t3 - t2) + (time.perf_counter() - t4)
-        return {"reward_mean": total_reward / cfg.episode_length, "noise": sigma}
+        sampled = len(range(0, cfg.episode_length, cfg.condition_every)) if self.conditions else 1
+        conditions = {f"cond/{name}": value / sampled for name, value in held.items()}
+        return {"reward_mean": total_reward / cfg.episode_length, "noise": sigma, **conditions}
+
+    def _condition_bundles(self) -> dict:
+        """The reward's named sub-goal conditions as rewards of their own (:mod:`lamarl.functions.conditions`),
+        validated like the bundle; {} when it names none."""
+        from lamarl.functions.bundle import load_bundle
+        from lamarl.functions.conditions import condition_bundles
+
+        made = condition_bundles(self.bundle.path, self.run_dir / "conditions")
+        return {name: load_bundle(path) for name, path in made.items()}
 
     def _explore(self, obs: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The authors' exploration: Gaussian noise of std ``sigma`` on the actor's action, clamped to the
@@ -444,6 +462,16 @@ class Trainer:
                 f"expert observations are {layout!r} ({self.experts.obs_dim} numbers) but the learner uses "
                 f"{cfg.task.obs_layout!r} ({cfg.task.obs_dim}); collect them with --obs-layout {cfg.task.obs_layout}"
             )
+        seen = set(self.experts.spec.task.get("shapes") or ())
+        unseen = [name for name in cfg.task.shapes if name not in seen]
+        if unseen:
+            message = (
+                f"the experts in {cfg.experts} never assembled {', '.join(unseen)} (they show "
+                f"{', '.join(sorted(seen))}), which training draws: the discriminator learns those shapes' reward "
+                "from other shapes' demonstrations"
+            )
+            self.warnings.append(message)
+            self.log.event(f"warning: {message}")
         self.discriminator = Discriminator(
             cfg.task.obs_dim,
             2,

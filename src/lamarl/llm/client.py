@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Literal, Protocol
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -292,10 +293,15 @@ class OpenAICompatibleClient:
         stream: bool = True,
         sleep: Callable[[float], None] = time.sleep,
     ) -> None:
+        if base_url is None:
+            base_url, source = os.environ.get("OPENAI_BASE_URL") or DEFAULT_BASE_URL, "$OPENAI_BASE_URL"
+        else:
+            source = "--base-url"
+        check_base_url(base_url, source)  # before the SDK's import, which takes seconds
         import openai
 
         self.model = model
-        self.base_url = (base_url or os.environ.get("OPENAI_BASE_URL") or DEFAULT_BASE_URL).rstrip("/")
+        self.base_url = base_url.rstrip("/")
         key = api_key or os.environ.get("OPENAI_API_KEY")
         if not key:
             if self.base_url == DEFAULT_BASE_URL:
@@ -554,6 +560,22 @@ class OpenAICompatibleClient:
         return LLMServerError(f"{self.base_url} sent an unusable reply for {request.model!r} ({tries}): {last}")
 
 
+def check_base_url(url: str, source: str = "--base-url") -> None:
+    """Refuse a server address that is no http(s) URL with a host before any request (the SDK and urllib
+    would fail on it later, with a traceback or a retried "connection error")."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(url)
+        parts.port  # noqa: B018  a port that is no number raises here
+    except ValueError:
+        parts = None
+    if parts is None or parts.scheme not in ("http", "https") or not parts.hostname:
+        raise LLMRequestError(
+            f"{source} must be an http(s) URL with a host, e.g. http://localhost:8000/v1; got {url!r}"
+        )
+
+
 class _Silence(Exception):
     """Internal: a stream stopped sending for longer than the timeout."""
 
@@ -592,6 +614,103 @@ def _api_message(exc) -> str:
         if isinstance(err, dict) and err.get("message"):
             return str(err["message"])
     return str(getattr(exc, "message", exc))
+
+
+# ---------------------------------------------------------------------------------------------- answered by hand
+class AnswerDirClient:
+    """A model behind a chat window, or a person: each request becomes ``DIR/request-N.md`` (the messages to
+    read or paste, with the reply's budget) and ``DIR/request-N.json`` (the raw request), and its reply is the
+    text of ``DIR/reply-N.md`` once that file exists. Write the reply elsewhere and rename it into place, so
+    that a half-written file is never read. Waiting is bounded by the request's own time (the generation's
+    ``--max-seconds``); a request asked again (a rerun after a timeout) reuses its number and any reply already
+    written. The server identity is fixed, so a rerun in another folder still hits the reply cache."""
+
+    def __init__(self, directory: str | Path, model: str = "manual", *, poll_s: float = 0.5) -> None:
+        self.directory = Path(directory)
+        self.model = model or "manual"
+        self.base_url = "answer-dir"
+        self.poll_s = poll_s
+        self._lock = threading.Lock()
+        self.directory.mkdir(parents=True, exist_ok=True)
+
+    def describe_server(self) -> dict:
+        return {
+            "base_url": self.base_url,
+            "model": self.model,
+            "reported": {"id": self.model, "owned_by": "answer-dir"},
+            "context": None,
+        }
+
+    def _number(self, key: str, request: ChatRequest) -> int:
+        """The request's number: that of an earlier identical request in the folder, else the next free one
+        (its files written before anyone is told to answer it)."""
+        with self._lock:
+            numbers = []
+            for path in self.directory.glob("request-*.json"):
+                stem = path.stem.removeprefix("request-")
+                if not stem.isdigit():
+                    continue
+                numbers.append(int(stem))
+                try:
+                    if json.loads(path.read_text(encoding="utf-8")).get("key") == key:
+                        return int(stem)
+                except (OSError, json.JSONDecodeError):
+                    continue
+            n = max(numbers, default=0) + 1
+            raw = {
+                "key": key,
+                "model": self.model,
+                "tag": request.tag,
+                "max_tokens": request.max_tokens,
+                "temperature": request.temperature,
+                "messages": [dict(m) for m in request.messages],
+            }
+            (self.directory / f"request-{n}.json").write_text(json.dumps(raw, indent=1) + "\n", encoding="utf-8")
+            (self.directory / f"request-{n}.md").write_text(_readable(n, request), encoding="utf-8")
+            return n
+
+    def complete(self, request: ChatRequest) -> ChatReply:
+        key = request.key()
+        n = self._number(key, request)
+        reply = self.directory / f"reply-{n}.md"
+        start = time.monotonic()
+        limit = request.timeout_s
+        while not reply.is_file():
+            waited = time.monotonic() - start
+            if limit is not None and waited >= limit:
+                raise LLMTimeout(
+                    f"no {reply} within {limit:.0f} s (the time left of --max-seconds); write it, then run the "
+                    "command again: the answered requests are cached and this one keeps its number"
+                )
+            if request.progress is not None:
+                request.progress(0, waited)
+            time.sleep(self.poll_s)
+        text = reply.read_text(encoding="utf-8")
+        prompt_chars = sum(len(m["content"]) for m in request.messages)
+        return ChatReply(
+            text=text,
+            model=self.model,
+            prompt_tokens=prompt_chars // 4,
+            completion_tokens=len(text) // 4,
+            finish_reason="stop",
+            latency_s=time.monotonic() - start,
+            tokens_estimated=True,
+        )
+
+
+def _readable(n: int, request: ChatRequest) -> str:
+    """A request as a person reads it: each message under its role, then what to write where."""
+    parts = [f"# Request {n} ({request.tag or 'request'})", ""]
+    for message in request.messages:
+        parts += [f"## {message['role']}", "", message["content"].rstrip(), ""]
+    budget = f", at most about {request.max_tokens:,} tokens" if request.max_tokens else ""
+    parts += [
+        "---",
+        f"Answer as the assistant would, the next message only{budget}. Write it to reply-{n}.md in this folder "
+        f"(write reply-{n}.tmp first, then rename it to reply-{n}.md).",
+        "",
+    ]
+    return "\n".join(parts)
 
 
 # ---------------------------------------------------------------------------------------------- scripted

@@ -355,6 +355,10 @@ class FunctionGenerator:
         ``llm/rounds.jsonl`` (this run's transcript; ``transcript`` puts it elsewhere, e.g. a replay's own
         folder) in any case. An LLM error is raised with the stage and the transcript in its message and
         the partial result (usage included) as its ``result``."""
+        body = self._official if self.options.protocol == "official" else self._stages
+        return self._start_run(out_dir, transcript, body)
+
+    def _start_run(self, out_dir, transcript, body: Callable[[GenerationResult], None], event: str = "start"):
         out = Path(out_dir)
         (out / "llm").mkdir(parents=True, exist_ok=True)
         self._transcript = Path(transcript) if transcript is not None else out / "llm" / "rounds.jsonl"
@@ -363,14 +367,9 @@ class FunctionGenerator:
         o = self.options
         result = GenerationResult(ok=False, task=self.task.name, mode=self.mode, options=o.model_dump())
         result.transcript = str(self._transcript)
-        self._event(
-            "start", task=self.task.name, task_version=self.task.version, mode=self.mode, options=o.model_dump()
-        )
+        self._event(event, task=self.task.name, task_version=self.task.version, mode=self.mode, options=o.model_dump())
         try:
-            if o.protocol == "official":
-                self._official(result)
-            else:
-                self._stages(result)
+            body(result)
         except _Failed as exc:
             result.failure = str(exc)
         except LamarlError as exc:  # the server, the budget or the replay cache: a clear error for the caller
@@ -404,6 +403,12 @@ class FunctionGenerator:
             self._event("analysis", **analysis.model_dump())
             conversation.append(prompts.generation_request())
             self._parts[prompts.FORMAT_GENERATION.name] = str(prompts.FORMAT_GENERATION.version)
+        self._generation_rounds(conversation, plan, result)
+
+    def _generation_rounds(self, conversation: list[Message], plan: FunctionPlan | None, result) -> None:
+        """Ask for the functions, check them, review them; repair rounds until accepted (``result`` filled)
+        or ``max_repairs`` spent (:class:`_Failed`). ``plan`` None: the reply lists skills and sub-goals."""
+        o = self.options
         tail: list[Message] = []  # a repair round: the latest reply and its problems
         for round_index in range(o.max_repairs + 1):
             tag = f"generation.{round_index}"
@@ -488,6 +493,29 @@ class FunctionGenerator:
                     result.review = {**verdict.model_dump(), "reviewer": "human (edited)", "llm_verdict_ok": verdict.ok}
                     return verdict, [], (policy, reward)
         raise _Failed(f"the human review ended after {MAX_HUMAN_EDITS} rounds without accepting valid functions")
+
+    # ------------------------------------------------------------------ reflection
+    def revise(
+        self,
+        out_dir: str | Path,
+        previous: tuple[str | None, str],
+        plan: FunctionPlan,
+        feedback: str,
+        *,
+        transcript: str | Path | None = None,
+    ) -> GenerationResult:
+        """Revised functions from training results (reflection): one self-contained request holding the
+        structured prompt, the ``previous`` (policy, reward) sources with their ``plan``, and ``feedback``,
+        then the checks, repairs and review of a generation. Written to ``out_dir`` as :meth:`run` does."""
+        return self._start_run(
+            out_dir, transcript, lambda result: self._revise(result, previous, plan, feedback), event="revise"
+        )
+
+    def _revise(self, result: GenerationResult, previous, plan: FunctionPlan, feedback: str) -> None:
+        request = prompts.reflection_prompt(self.task, self.mode, previous, plan, feedback)
+        self._parts.update(request.parts)
+        self._prompt_hash = prompt_hash(request.messages)
+        self._generation_rounds(list(request.messages), None, result)
 
     # ------------------------------------------------------------------ official protocol
     def _official(self, result: GenerationResult) -> None:

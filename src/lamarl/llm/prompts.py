@@ -234,6 +234,60 @@ def length_repair_request(budget: int) -> Message:
     return {"role": "user", "content": REPAIR_LENGTH.text.format(budget=budget)}
 
 
+REFLECT = PromptPart(
+    "reflect",
+    1,
+    "Revise the functions so that the trained swarm does the task better, guided by the measurements above: "
+    "keep what works, change what the numbers show to be wrong. The learner, its settings and the "
+    "measurements stay the same from round to round; only your functions change.\n"
+    "Write the reward with one named condition per key sub-goal: define `reward_conditions` with the same "
+    "arguments as compute_reward, returning a dict literal that maps a short snake_case name per sub-goal to "
+    "a boolean value of the reward's shape, and make compute_reward return 1 exactly where all of them hold "
+    "(0 elsewhere). The conditions are measured by name in the next round.\n"
+    "Reply with one ```python block that defines robot_policy, compute_reward and reward_conditions (and any "
+    "helper functions they use), then one ```json block listing what they implement:\n```json\n"
+    '{"basic_skills": ["..."], "key_sub_goals": ["..."]}\n```',
+)
+
+
+def reflection_prompt(
+    task: TaskDefinition,
+    mode: Mode,
+    previous: tuple[str | None, str],
+    plan,
+    feedback: str,
+) -> Prompt:
+    """One self-contained request for revised functions (reflection): the structured prompt of a generation
+    without its analysis questions, the present functions with their skills and sub-goals, the measurements
+    of training them (``feedback``, markdown), and the revision request."""
+    env, desc, _, notes = task_parts(task)
+    contract = _contract(mode, with_api=True)
+    api = api_part(mode)
+    prompt = Prompt([])
+    prompt.add(ROLE_STAGES, env, desc, notes, contract, api, REFLECT)
+    policy, reward = previous
+    code = "\n\n".join(f"```python\n{src.strip()}\n```" for src in (policy, reward) if src)
+    prompt.messages = [
+        {"role": "system", "content": ROLE_STAGES.text},
+        {
+            "role": "user",
+            "content": _sections(
+                ("Environment", env.text),
+                ("Task", desc.text),
+                ("Basic APIs", api.text),
+                ("Functions to write", contract.text),
+                ("Notes", notes.text),
+                ("The present functions", code),
+                ("Their basic skills", _enumerate(list(plan.basic_skills))),
+                ("Their key sub-goals", _enumerate(list(plan.key_sub_goals))),
+                ("What training them gave", feedback.strip()),
+                ("Revise them", REFLECT.text),
+            ),
+        },
+    ]
+    return prompt
+
+
 def _enumerate(items: list[str]) -> str:
     return "\n".join(f"{i}. {s}" for i, s in enumerate(items, 1)) or "(none given)"
 

@@ -29,6 +29,7 @@ from typing import Literal
 
 from lamarl.llm.client import (
     Abandoned,
+    AnswerDirClient,
     BudgetExceeded,
     ChatReply,
     ChatRequest,
@@ -352,11 +353,18 @@ def open_client(
     max_context: int | None = None,
     retries: int = 1,
     stream: bool = True,
+    answer_dir: str | Path | None = None,
 ) -> RecordingClient:
     """The client the commands use: an OpenAI-compatible server (none when replaying) behind the
     recorder, logging to ``<run_dir>/llm/requests.jsonl`` (a replay to ``<run_dir>/llm/replays/<time>/``,
     so the recorded run's log stays as it was) and caching under ``cache_dir`` (default
     ``<run_dir>/llm/cache``). ``retries``: further attempts after a failed one (see the client)."""
+    if answer_dir is not None:
+        if base_url is not None:
+            raise LLMRequestError(
+                "give either --base-url (a server) or --answer-dir (replies written to files), not both"
+            )
+        model = model or "manual"
     if not model:
         raise LLMRequestError("no model given (--model or $LAMARL_LLM_MODEL)")
     run_dir = Path(run_dir)
@@ -366,6 +374,8 @@ def open_client(
     inner = (
         None
         if replay
+        else AnswerDirClient(answer_dir, model)
+        if answer_dir is not None
         else OpenAICompatibleClient(
             model,
             base_url=base_url,

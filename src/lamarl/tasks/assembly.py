@@ -54,9 +54,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
 
 from lamarl.device import resolve_device
-from lamarl.errors import ConfigError
+from lamarl.errors import ConfigError, ImageTooCoarse
 from lamarl.jit import kernel
-from lamarl.shapes import LETTERS, Region, Scaling, get_shape
+from lamarl.shapes import LETTERS, Region, Scaling, get_shape, resolvable_area
 from lamarl.sim.neighbours import (
     neighbours_in_list,
     neighbours_in_pair_matrix,
@@ -197,10 +197,35 @@ class AssemblyConfig(BaseModel):
     def check_shapes(self, names) -> None:
         """Load every shape at this config's size and check it fits the swarm, before any work starts (so an
         infeasible or malformed shape is one clear error, not a failure midway)."""
-        for name in names:
-            region = get_shape(name, scaling=self.scaling, area=self.area, height=self.height, cell_size=self.cell_size)
+        for region in self.regions(names):
             if self.check_feasible:
                 region.check_feasible(self.n_robots, self.r_avoid)
+
+    def regions(self, names, area: float | None = None) -> list[Region]:
+        """The shapes ``names`` discretised at this config's size (``area``: another, a curriculum's). A swarm
+        whose density-rule area is more than a shape's image resolves is told the largest swarm that fits."""
+        try:
+            return [
+                get_shape(n, scaling=self.scaling, area=area or self.area, height=self.height, cell_size=self.cell_size)
+                for n in names
+            ]
+        except ImageTooCoarse:
+            if area is not None or self.scaling != "area" or not math.isclose(self.area, self.with_swarm().area):
+                raise  # a size the user chose: the shape's own message says what its image resolves
+            raise ImageTooCoarse(self._swarm_too_large(names)) from None
+
+    def _swarm_too_large(self, names) -> str:
+        """What limit a swarm hit that the density rule makes larger than the shapes' images resolve."""
+        largest = min(resolvable_area(n, self.cell_size) for n in names)
+        # the rule's area grows with the swarm (a swarm below 3 has 3's: then none fits, and so it reads)
+        fits = math.floor(largest / (self.area / self.n_robots))
+        most = f"at most {fits} robots fit" if fits >= 3 else "no swarm fits"
+        return (
+            f"{self.n_robots} robots are too many for the shapes' images: the density rule makes each shape "
+            f"{self.area:.4g} m^2 in cells of {self.cell_size:.3g} m (about {self.area / self.cell_size**2:,.0f} "
+            f"cells), and their images resolve at most {largest:.4g} m^2 at that cell size; {most} at "
+            f"r_avoid={self.r_avoid:g} m with these cells (larger cells allow more)"
+        )
 
     @property
     def functions_r_avoid(self) -> float:
@@ -282,9 +307,7 @@ class AssemblyTask:
         self.reward_fn = reward_fn
         cfg = self.config
         self.regions: list[Region] = [  # with a curriculum, every shape at each of its areas in turn
-            get_shape(s, scaling=cfg.scaling, area=area, height=cfg.height, cell_size=cfg.cell_size)
-            for area in (cfg.areas or (cfg.area,))
-            for s in cfg.shapes
+            region for area in (cfg.areas or (None,)) for region in cfg.regions(cfg.shapes, area)
         ]
         if cfg.check_feasible:
             for region in self.regions:

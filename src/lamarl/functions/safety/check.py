@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,13 +64,17 @@ def check_functions(
     policy_source: str | None,
     reward_source: str,
     mode: str,
-    snapshots: list[Snapshot],
+    snapshots: list[Snapshot] | Callable[[], list[Snapshot]],
     limits: Limits = Limits(),
     *,
     policy_filename: str = "policy.py",
     reward_filename: str = "reward.py",
 ) -> CheckReport:
     """Static validation, then every function on every snapshot (twice, for determinism) in a sandboxed child.
+
+    ``snapshots`` may be a function that samples them: it is called only once the static layer has passed, so
+    that code the AST rules refuse costs no simulation. A static failure reports every source's static error
+    and starts no child.
 
     Never raises for bad generated code: each problem is a typed :class:`FunctionError` in ``errors`` (at
     most one per function). Returns within about ``limits.wall_seconds`` + 1 s whatever the code does.
@@ -81,7 +86,7 @@ def check_functions(
     def_lines, errors = _validate(sources, mode)
     if errors:
         return CheckReport(False, errors, ["ast-allowlist"])
-    check = _Check(sources, mode, list(snapshots), limits, def_lines)
+    check = _Check(sources, mode, list(snapshots() if callable(snapshots) else snapshots), limits, def_lines)
     run = run_child({"mode": mode, "sources": sources, "snapshots": check.snapshots}, limits, check.output_cap())
     layers, notes, records, running = check.read(run)
     check.collect(records)

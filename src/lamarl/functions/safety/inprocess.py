@@ -32,6 +32,8 @@ from lamarl.functions.safety.errors import (
 from lamarl.functions.safety.namespace import MATH_FACADE, NP_FACADE, SAFE_BUILTINS
 from lamarl.functions.safety.static import AST_LOCK, KIND_ENTRY, validated
 
+_FLOAT64 = np.dtype(np.float64)
+
 
 class SandboxTimeout(BaseException):
     """Raised by the alarm handler; a BaseException so nothing on the way down swallows it."""
@@ -143,12 +145,22 @@ class Program:
         out = np.empty((n_envs, n_robots, *tail))
         envs = range(n_envs - 1, -1, -1) if reverse else range(n_envs)
         robots = range(n_robots - 1, -1, -1) if reverse else range(n_robots)
+        plain = self._plain_output
         for e in envs:
             api.bind(e)
             self.globals["l_cell"] = float(snapshot.l_cell[e])
+            out_e = out[e]
             for i in robots:
-                out[e, i] = self._as_output(fn(i), tail, f" for env {e}, robot {i}")
+                value = fn(i)
+                out_e[i] = value if plain(value) else self._as_output(value, tail, f" for env {e}, robot {i}")
         return out
+
+    def _plain_output(self, value) -> bool:
+        """Whether one robot's output is already what :meth:`_as_output` would make of it (a float64 array of
+        shape (2,) from a policy, 0 or 1 from a reward), so the per-robot loop can store it as it is."""
+        if self.kind == "reward":
+            return type(value) in (int, bool, float) and (value == 0 or value == 1)
+        return type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (2,) and self.max_elements >= 2
 
     def _as_output(self, value, shape: tuple, where: str) -> np.ndarray:
         name = KIND_ENTRY[self.kind]

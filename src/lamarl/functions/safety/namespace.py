@@ -47,29 +47,31 @@ VALUE_ATTRS = frozenset(
 MAX_CREATED_ELEMENTS = 100_000_000
 
 
-class _Facade:
-    """Read-only object exposing an explicit set of attributes (the ``np``/``math`` seen by generated code)."""
+def _facade(label: str, items: dict) -> object:
+    """A read-only object exposing an explicit set of attributes (the ``np``/``math`` seen by generated code).
 
-    __slots__ = ("_label", "_items")
+    It is the one instance of a class of its own whose attributes are the items, so that ``np.zeros`` is a plain
+    attribute lookup (generated code names ``np`` a few times per robot and step); it has no instance state."""
 
-    def __init__(self, label: str, items: dict) -> None:
-        object.__setattr__(self, "_label", label)
-        object.__setattr__(self, "_items", dict(items))
+    def missing(self, name: str):
+        raise AttributeError(f"{label}.{name} is not available in generated code")
 
-    def __getattr__(self, name: str):
-        items = object.__getattribute__(self, "_items")
-        if name in items:
-            return items[name]
-        raise AttributeError(f"{object.__getattribute__(self, '_label')}.{name} is not available in generated code")
-
-    def __setattr__(self, name, value):
+    def read_only(self, name, value):
         raise AttributeError("the facade is read-only")
 
-    def __repr__(self) -> str:
-        return f"<{object.__getattribute__(self, '_label')} (restricted)>"
+    attributes = {name: staticmethod(value) for name, value in items.items()}
+    attributes.update(
+        __slots__=(),
+        __getattr__=missing,
+        __setattr__=read_only,
+        __repr__=lambda self: f"<{label} (restricted)>",
+    )
+    return type("Facade", (), attributes)()
 
 
 def _size_of(shape) -> int:
+    if type(shape) is int:  # the common np.zeros(2), without the general conversion
+        return shape
     dims = (shape,) if np.isscalar(shape) else tuple(shape)
     return math.prod(int(d) for d in dims)
 
@@ -120,7 +122,7 @@ def _guarded_repeat(a, repeats, axis=None):
     return np.repeat(a, repeats, axis=axis)
 
 
-def _make_numpy_facade() -> _Facade:
+def _make_numpy_facade() -> object:
     items = {n: getattr(np, n) for n in NUMPY_NAMES}
     items.update(
         zeros=_guard_shape(np.zeros),
@@ -132,13 +134,13 @@ def _make_numpy_facade() -> _Facade:
         identity=lambda n, *a, **k: _guarded_eye(n, None, *a, **k),
         tile=_guarded_tile,
         repeat=_guarded_repeat,
-        linalg=_Facade("np.linalg", {n: getattr(np.linalg, n) for n in LINALG_NAMES}),
+        linalg=_facade("np.linalg", {n: getattr(np.linalg, n) for n in LINALG_NAMES}),
     )
-    return _Facade("np", items)
+    return _facade("np", items)
 
 
 NP_FACADE = _make_numpy_facade()
-MATH_FACADE = _Facade("math", {n: getattr(math, n) for n in MATH_NAMES})
+MATH_FACADE = _facade("math", {n: getattr(math, n) for n in MATH_NAMES})
 
 
 def _no_print(*args, **kwargs) -> None:
