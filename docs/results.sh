@@ -17,7 +17,8 @@ python docs/study/figures.py docs/table_i/sequential/table.json docs/table_i/seq
 lamarl experiment compare --methods meanshift,shipped,shipped-mdr,shipped-airl --shapes R --steps 300 --seed 0 \
   --threads 2 -o /tmp/lamarl-fig5 --fig5 docs/table_i/fig5.png --figure-shapes L,A,M,A,R,L --json > /dev/null
 lamarl eval shipped --protocol sequential --shapes R,L,plus,B,O,T --png docs/lamarl_trajectories.png > /dev/null
-lamarl eval --controller meanshift --protocol sequential --shapes R,L,plus,B,O,T --png docs/demo_trajectories.png > /dev/null
+lamarl demo --steps 200 --no-gif --out /tmp/lamarl-demo > /dev/null && cp /tmp/lamarl-demo/trajectories.png docs/demo_trajectories.png \
+  && cp /tmp/lamarl-demo/metrics.md docs/demo_metrics.md
 for protocol in sequential per-shape; do
   lamarl eval shipped-real-robots --shapes A..Z,plus --protocol "$protocol" --steps 300 --seed 0 --json \
     > "docs/real_robots/lamarl_$protocol.json"

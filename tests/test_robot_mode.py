@@ -199,7 +199,10 @@ def test_code_that_changes_what_it_is_given_and_returns_odd_types(states):
     compiled = compile_functions(MUTATING_POLICY, ODD_REWARD, "robot")
     for program in (compiled._policy, compiled._reward):
         for s in states[::3]:
+            before = [a.copy() for a in (s.position, s.velocity, s.target_cell, s.cell_pos, s.neighbor_ids)]
             assert program.raw(s).tobytes() == reference_raw(program, s).tobytes(), program.kind
+            after = (s.position, s.velocity, s.target_cell, s.cell_pos, s.neighbor_ids)
+            assert all(np.array_equal(x, y) for x, y in zip(before, after))  # the snapshot is untouched
 
 
 def test_bad_output_names_the_env_and_robot(states):
