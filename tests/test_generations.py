@@ -32,3 +32,31 @@ def test_recorded_generation_replays_into_the_bundled_functions(name, tmp_path):
     for file in ("policy.py", "reward.py"):
         assert (out / file).read_bytes() == (bundled / file).read_bytes(), file
     assert meta.provenance["author"] == "llm" and meta.provenance["prompt_hash"] == doc["prompt_hash"]
+
+
+@pytest.mark.slow
+def test_recorded_reflection_round_replays_into_its_revision(tmp_path):
+    """Round 0's measurements give the feedback that was sent, byte for byte, and the cached reply to it goes
+    through the checks into round 1's functions, byte for byte."""
+    from lamarl.experiments.reflect import ReflectConfig, ReflectionChecker, feedback
+    from lamarl.functions.bundle import read_sources
+    from lamarl.llm.pipeline import FunctionGenerator, GenerationOptions
+    from lamarl.llm.recording import open_client
+    from lamarl.llm.replies import FunctionPlan
+    from lamarl.llm.tasks import ASSEMBLY
+
+    record = Path(__file__).resolve().parents[1] / "docs" / "reflection" / "fb1"
+    cfg = ReflectConfig.model_validate(json.loads((record / "reflect.json").read_text())["config"])
+    doc = json.loads((record / "round-0" / "eval.json").read_text())
+    history = [{"round": 0, "score": doc["score"], "validation": doc["validation"]}]
+    text = feedback(0, doc, json.loads((record / "reference.json").read_text()), history, cfg)
+    assert text == (record / "round-0" / "feedback.md").read_text()
+    client = open_client("frontier-llm", tmp_path, replay=True, cache_dir=record / "llm" / "cache")
+    meta = read_meta(record / "round-0" / "bundle")
+    plan = FunctionPlan(basic_skills=meta.basic_skills, key_sub_goals=meta.key_sub_goals)
+    options = GenerationOptions(mode=meta.mode, max_seconds=7000)
+    generator = FunctionGenerator(client, ASSEMBLY, options, checker=ReflectionChecker())
+    result = generator.revise(tmp_path / "r1", read_sources(record / "round-0" / "bundle"), plan, text)
+    assert result.ok, result.failure
+    for file in ("policy.py", "reward.py"):
+        assert (tmp_path / "r1" / file).read_bytes() == (record / "round-1" / "bundle" / file).read_bytes()
