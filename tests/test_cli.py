@@ -264,3 +264,22 @@ def test_avg_row_averages_every_column():
     ]
     avg = average_row(rows)
     assert (avg.m1_mean, avg.collisions, avg.collisions_per_step) == pytest.approx((0.3, 20.0, 2.0))
+
+
+def test_experts_ctrl_c_says_what_is_kept_and_how_to_resume(tmp_path, monkeypatch, capsys):
+    import lamarl.learn.experts as experts
+    from lamarl.cli import main
+
+    def interrupted(directory, spec, progress=None):
+        progress(1, spec.chunks)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(experts, "collect_experts", interrupted)
+    out = tmp_path / "experts"
+    monkeypatch.setattr(sys, "argv", ["lamarl", "experts", "collect", "-o", str(out), "--pairs", "100000"])
+    with pytest.raises(SystemExit) as stop:
+        main()
+    assert stop.value.code == 130
+    err = capsys.readouterr().err
+    assert "interrupted: 1 of 3 chunks are complete" in err and "run the same command again to resume" in err
+    assert "a chunk is 8 whole episodes" in err

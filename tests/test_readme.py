@@ -94,6 +94,8 @@ def test_the_tour_runs_with_tiny_sizes(tmp_path, monkeypatch):
             argv += ["--episodes", "3"]  # one more episode than the tiny run had
         result = CliRunner().invoke(app, argv)
         assert result.exit_code == 0, f"lamarl {' '.join(argv)}\n{result.output}"
+        if "airl" in argv:  # the experts were collected on R alone: training on A..Z is warned about
+            assert "warning: the experts in experts never assembled A, B" in result.output, result.output
         ran.append(name)
     for expected in ("shapes render", "simulate", "functions check", "train", "experts collect", "eval", "export"):
         assert expected in ran, expected
