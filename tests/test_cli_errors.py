@@ -37,6 +37,7 @@ BASELINES: dict[str, list[str]] = {
     ],
     "eval": ["--controller", "meanshift", "--shapes", "R", "--steps", "1"],
     "export": ["shipped", "-o", "{tmp}/policy.onnx"],
+    "deploy rehearse": ["shipped-real-robots", "--shapes", "T", "--steps", "1"],
     "generate": ["--model", "m", "--base-url", "{url}", "-o", "{tmp}/bundle"],
     "reflect": [
         "paper", "-o", "{tmp}/reflect", "--model", "m", "--base-url", "{url}", "--rounds", "0", "--episodes", "1",

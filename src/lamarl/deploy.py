@@ -38,7 +38,11 @@ class RobotRuntime:
             import onnxruntime
         except ImportError:
             raise DeployError("the robot runtime needs onnxruntime: pip install onnxruntime") from None
-        self.session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+        try:
+            self.session = onnxruntime.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime's own errors: a missing, truncated or foreign file
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise DeployError(f"{onnx_path} is not a readable ONNX model ({first})") from None
         meta = self.session.get_modelmeta().custom_metadata_map
         missing = [k for k in ("obs_layout", "r_avoid", "r_sense", "n_hn", "n_hc", "obs_dim") if k not in meta]
         if missing:

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from lamarl.controllers.base import Controller
+from lamarl.faults import FaultConfig, Faults
 from lamarl.metrics import coverage_rate, official_uniformity_of_counts, uniformity_of_counts, voronoi_counts
 from lamarl.sim.neighbours import pair_values
 from lamarl.tasks.assembly import AssemblyConfig, AssemblyTask
@@ -268,6 +269,7 @@ class _Setup:
     device: str
     reward_fn: Callable[[AssemblyTask], torch.Tensor] | None
     record: bool
+    faults: FaultConfig | None = None
 
     def run(
         self,
@@ -283,7 +285,10 @@ class _Setup:
         task = AssemblyTask(cfg, n_envs=self.n_envs, device=self.device, reward_fn=self.reward_fn)
         task.reset(seed=self.seed)
         task.set_target(0, 0.0, (0.0, 0.0))
-        return task, rollout(task, self.make_controller(task), steps, record=self.record, progress=progress)
+        controller = self.make_controller(task)
+        if self.faults is not None and self.faults.any:
+            controller = Faults(self.faults, seed=self.seed)(controller)
+        return task, rollout(task, controller, steps, record=self.record, progress=progress)
 
 
 def evaluate_shapes(
@@ -298,9 +303,11 @@ def evaluate_shapes(
     reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
     record: bool = False,
     progress: Callable[[str], None] | None = None,
+    faults: FaultConfig | None = None,
 ) -> tuple[list[ShapeResult], dict[str, Rollout]]:
-    """The ``per-shape`` protocol: each shape on its own, fixed pose, ``steps`` steps from a seeded reset."""
-    setup = _Setup(make_controller, config, seed, n_envs, device, reward_fn, record)
+    """The ``per-shape`` protocol: each shape on its own, fixed pose, ``steps`` steps from a seeded reset;
+    under ``faults`` (:mod:`lamarl.faults`, seeded by ``seed``) when given."""
+    setup = _Setup(make_controller, config, seed, n_envs, device, reward_fn, record, faults)
     results, runs = [], {}
     for shape in shapes:
         task, run = setup.run((shape,), None, steps)
@@ -323,9 +330,11 @@ def evaluate_sequence(
     reward_fn: Callable[[AssemblyTask], torch.Tensor] | None = None,
     record: bool = False,
     progress: Callable[[int], None] | None = None,
+    faults: FaultConfig | None = None,
 ) -> tuple[list[ShapeResult], Rollout, AssemblyTask]:
-    """The ``sequential`` protocol (Fig. 5): one swarm assembles ``shapes`` in turn, ``steps_per_shape`` each."""
-    setup = _Setup(make_controller, config, seed, n_envs, device, reward_fn, record)
+    """The ``sequential`` protocol (Fig. 5): one swarm assembles ``shapes`` in turn, ``steps_per_shape`` each;
+    under ``faults`` when given."""
+    setup = _Setup(make_controller, config, seed, n_envs, device, reward_fn, record, faults)
     task, run = setup.run(tuple(shapes), steps_per_shape, steps_per_shape * len(shapes), progress)
     # metrics of step t belong to the shape targeted during that step (before a switch at its end)
     t = torch.arange(run.coverage.shape[0], device=run.coverage.device)

@@ -1,4 +1,5 @@
-"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, export, generate, reflect, demo, experiment.
+"""The ``lamarl`` command line: shapes, simulate, functions, train, eval, export, deploy, generate, reflect, demo,
+experiment.
 
 Every command has ``--help``; user errors print one line (``error: ...``) and exit with code 2;
 ``--json`` prints exactly one JSON document on stdout (progress goes to stderr).
@@ -26,6 +27,7 @@ app = typer.Typer(
 def _register_all() -> None:
     from lamarl.cli import (
         demo,
+        deploy,
         evaluate,
         experiment,
         experts,
@@ -38,7 +40,20 @@ def _register_all() -> None:
         train,
     )
 
-    for command in (shapes, simulate, functions, experts, train, evaluate, export, generate, reflect, demo, experiment):
+    for command in (
+        shapes,
+        simulate,
+        functions,
+        experts,
+        train,
+        evaluate,
+        export,
+        deploy,
+        generate,
+        reflect,
+        demo,
+        experiment,
+    ):
         command.register(app)
 
 

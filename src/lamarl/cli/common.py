@@ -39,6 +39,34 @@ SettingOpt = typer.Option(
 )
 
 
+def _fault_help(name: str, unit: str) -> str:
+    from lamarl.faults import FaultConfig
+
+    return f"{FaultConfig.model_fields[name].description}{unit} (lamarl.faults; default: none)"
+
+
+PositionNoiseOpt = typer.Option(0.0, "--position-noise", min=0, help=_fault_help("position_noise", ", per step"))
+VelocityNoiseOpt = typer.Option(0.0, "--velocity-noise", min=0, help=_fault_help("velocity_noise", ", per step"))
+SensingDelayOpt = typer.Option(0, "--sensing-delay", min=0, max=1000, help=_fault_help("sensing_delay", ""))
+MessageDropOpt = typer.Option(0.0, "--message-drop", min=0, max=0.999, help=_fault_help("message_drop", ", per step"))
+ControlPeriodOpt = typer.Option(
+    1, "--control-period", min=1, max=1000, help=_fault_help("control_period", " (2: half rate)")
+)
+ActuationDelayOpt = typer.Option(0, "--actuation-delay", min=0, max=1000, help=_fault_help("actuation_delay", ""))
+DeadRobotsOpt = typer.Option(0, "--dead-robots", min=0, help=_fault_help("dead_robots", ", chosen at random"))
+DeadAfterOpt = typer.Option(0, "--dead-after", min=0, help=_fault_help("dead_after", ""))
+
+
+def fault_config(**values):
+    """The :class:`~lamarl.faults.FaultConfig` of the fault options (a one-line error for a bad value)."""
+    from lamarl.faults import FaultConfig
+
+    try:
+        return FaultConfig(**values)
+    except ValueError as exc:
+        raise ConfigError(f"invalid fault {validation_message(exc)}") from None
+
+
 def shapes_option(default: str | None, what: str = "target shapes") -> typer.models.OptionInfo:
     """``--shapes R,L`` and ``--shape R --shape L``, one meaning on every command: each value is a comma list
     (``A..Z`` expands; image files allowed), and repeated values append."""

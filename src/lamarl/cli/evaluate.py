@@ -9,11 +9,20 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from lamarl.cli.common import (
+    ActuationDelayOpt,
+    ControlPeriodOpt,
+    DeadAfterOpt,
+    DeadRobotsOpt,
     DeviceOpt,
     JsonOpt,
+    MessageDropOpt,
+    PositionNoiseOpt,
     SeedOpt,
+    SensingDelayOpt,
+    VelocityNoiseOpt,
     check_media,
     emit_json,
+    fault_config,
     results_table,
     set_threads,
     shape_names,
@@ -57,10 +66,19 @@ def evaluate(
     mp4: Path | None = typer.Option(None, "--mp4", help="the same animation as MP4 (needs lamarl[video])"),
     fps: float = typer.Option(15, "--fps", min=0.1, help="animation frames per second (a frame every 5 steps)"),
     size: int = typer.Option(480, "--size", min=64, help="animation width and height in pixels"),
+    position_noise: float = PositionNoiseOpt,
+    velocity_noise: float = VelocityNoiseOpt,
+    sensing_delay: int = SensingDelayOpt,
+    message_drop: float = MessageDropOpt,
+    control_period: int = ControlPeriodOpt,
+    actuation_delay: int = ActuationDelayOpt,
+    dead_robots: int = DeadRobotsOpt,
+    dead_after: int = DeadAfterOpt,
     device: str = DeviceOpt,
     json_out: bool = JsonOpt,
 ) -> None:
-    """The paper's table for one method: M1 / M2 mean (std) and colliding pairs per step, shape by shape."""
+    """The paper's table for one method: M1 / M2 mean (std) and colliding pairs per step, shape by shape,
+    optionally under the faults of real robots (noise, delays, lost messages, a slower loop, dead robots)."""
     from lamarl.evaluate import PROTOCOLS, average_row, evaluate_sequence, evaluate_shapes
     from lamarl.methods import resolve
     from lamarl.tasks.assembly import AssemblyConfig
@@ -74,6 +92,11 @@ def evaluate(
     if protocol not in PROTOCOLS:
         raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
     check_media(png, gif, mp4)
+    faults = fault_config(
+        position_noise=position_noise, velocity_noise=velocity_noise, sensing_delay=sensing_delay,
+        message_drop=message_drop, control_period=control_period, actuation_delay=actuation_delay,
+        dead_robots=dead_robots, dead_after=dead_after,
+    )  # fmt: skip
     bundle = None
     if functions is not None:
         from lamarl.functions.bundle import load_bundle
@@ -88,6 +111,8 @@ def evaluate(
         task_cfg = task_cfg.model_copy(update={"area": area})
     names = shape_names(shapes)
     task_cfg.check_shapes(names)
+    if dead_robots > task_cfg.n_robots:
+        raise ConfigError(f"--dead-robots {dead_robots} but the swarm has {task_cfg.n_robots} robots")
     record = bool(png or gif or mp4)
     reward_fn = bundle.reward if bundle is not None else None
     with Progress(
@@ -106,6 +131,7 @@ def evaluate(
                 reward_fn=reward_fn,
                 record=record,
                 progress=lambda _: bar.advance(job),
+                faults=faults,
             )
             runs = [(by_shape[r.shape], [_region(n, task_cfg)]) for r, n in zip(results, names)]
         else:
@@ -121,6 +147,7 @@ def evaluate(
                 reward_fn=reward_fn,
                 record=record,
                 progress=lambda n: bar.advance(job, n),
+                faults=faults,
             )
             runs = [(run, task.regions)]
     rows = results + ([average_row(results)] if len(results) > 1 else [])
@@ -151,14 +178,15 @@ def evaluate(
                 "seed": seed,
                 "envs": envs,
                 "robots": task_cfg.n_robots,
+                "faults": faults.model_dump(),
                 "results": [r.to_dict() for r in rows],
                 "media": media,
             }
         )
         return
-    Console().print(
-        results_table(f"{name}: {protocol}, {steps} steps per shape, seed {seed}", rows, show_reward=bundle is not None)
-    )
+    under = "" if not faults.any else f", faults: {faults.describe()}"
+    title = f"{name}: {protocol}, {steps} steps per shape, seed {seed}{under}"
+    Console().print(results_table(title, rows, show_reward=bundle is not None))
     for m in media:
         Console().print(f"wrote {m}")
 

@@ -364,6 +364,9 @@ class AssemblyTask:
         if self.lattice is not None:  # world positions of every lattice point, for grid sensing
             self.grid_world = torch.zeros(E, self.lattice.height * self.lattice.width, 2, **f32)
         self.perception: Perception | None = None
+        #: ``[E, N]`` bool or None: robots that stay where they are, whatever the forces (a dead robot,
+        #: :mod:`lamarl.faults`); the others still collide with them
+        self.immobile: torch.Tensor | None = None
         self.metadata = {"name": "assembly", "obs_layout": cfg.obs_layout, "dt": cfg.physics.dt}
 
     # ------------------------------------------------------------------ the contract's read-only side
@@ -560,7 +563,11 @@ class AssemblyTask:
             if switch.numel():
                 nxt = (self.shape_index[switch] + 1) % len(self.regions)
                 self._place_target(nxt, self.rotation[switch], self.offset[switch], switch)
-        self.pos, self.vel = integrate(self.pos, self.vel, action, self.config.physics, self.pairs)
+        pos, vel = integrate(self.pos, self.vel, action, self.config.physics, self.pairs)
+        if self.immobile is not None:
+            still = self.immobile.unsqueeze(-1)
+            pos, vel = torch.where(still, self.pos, pos), vel.masked_fill(still, 0.0)
+        self.pos, self.vel = pos, vel
         self.elapsed += 1
         self.perception = self.perceive()
         reward = (
