@@ -62,6 +62,9 @@ BASELINES: dict[str, list[str]] = {
         "--eval-steps", "1", "--envs", "1",
     ],
     "experiment report": ["{compare}", "-o", "{tmp}/page"],
+    "experiment robustness": [
+        "--methods", "meanshift", "--shapes", "R", "--steps", "1", "--faults", "half control rate", "-o", "{tmp}/rob",
+    ],
     "experiment curves": ["{run}", "-o", "{tmp}/curves.png"],
 }  # fmt: skip
 #: the baseline's parameters a case of this one leaves out, as they cannot be combined with it (None: all)

@@ -176,3 +176,25 @@ def test_eval_takes_every_fault_and_reports_them_in_its_json():
         "control_period": 2, "actuation_delay": 1, "dead_robots": 1, "dead_after": 5,
     }  # fmt: skip
     assert 0.0 <= doc["results"][0]["m1_mean"] <= 1.0 and not math.isnan(doc["results"][0]["m2_mean"])
+
+
+def test_robustness_measures_every_method_under_every_fault_and_resumes(tmp_path):
+    from lamarl.errors import ConfigError
+    from lamarl.experiments.robustness import fault_grid, resolve_for_setting, run_robustness
+
+    swarm = {"n_robots": 8, "r_avoid": 0.25, "r_sense": 0.9}
+    resolved = resolve_for_setting(["meanshift", "random"], ["T"], swarm)
+    grid = {k: v for k, v in fault_grid(20).items() if k in ("none", "one dead robot", "messages lost 30 %")}
+    seen = []
+    doc = run_robustness(resolved, ["T"], tmp_path, faults=grid, steps=20, progress=lambda *a: seen.append(a))
+    assert set(doc["results"]) == set(grid) and all(set(r) == {"meanshift", "random"} for r in doc["results"].values())
+    assert not any(kept for *_, kept in seen)
+    table = (tmp_path / "robustness.md").read_text()
+    assert table.count("\n| ") == 1 + len(grid) and (tmp_path / "robustness.png").stat().st_size > 10_000
+    seen.clear()
+    again = run_robustness(resolved, ["T"], tmp_path, faults=grid, steps=20, progress=lambda *a: seen.append(a))
+    assert all(kept for *_, kept in seen) and again["results"] == doc["results"]
+    with pytest.raises(ConfigError, match="another protocol"):
+        run_robustness(resolved, ["T"], tmp_path, faults=grid, steps=30)
+    with pytest.raises(ConfigError, match="trained for 30 robots"):
+        resolve_for_setting(["shipped"], ["T"], swarm)

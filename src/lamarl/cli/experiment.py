@@ -133,6 +133,78 @@ def prompt_ablation(
         raise typer.Exit(1)
 
 
+@experiment_app.command("robustness")
+def robustness(
+    methods: str = typer.Option(
+        "meanshift,shipped-real-robots", "--methods", help="comma list: controllers and trained policies, as compare"
+    ),
+    setting: str = typer.Option(
+        "real-robots",
+        "--setting",
+        help="simulation | real-robots: the swarm (trained policies must have been trained for it)",
+    ),
+    shapes: list[str] = shapes_option("A..Z,plus"),
+    protocol: str = typer.Option("sequential", "--protocol", help="per-shape | sequential"),
+    steps: int = typer.Option(300, "--steps", min=1, help="steps per shape"),
+    seed: int = typer.Option(0, "--seed", help="the start's and the faults' seed"),
+    faults: str | None = typer.Option(
+        None, "--faults", help="comma list of fault labels (default: all; see --list-faults)"
+    ),
+    list_faults: bool = typer.Option(False, "--list-faults", help="print the fault labels and exit"),
+    out: Path | None = typer.Option(
+        None, "-o", "--out", help="directory for robustness.md / .json / .png; rerun to resume"
+    ),
+    threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+    json_out: bool = JsonOpt,
+) -> None:
+    """Every method under every fault of real robots (noise, delays, lost messages, half rate, a dead robot),
+    with the fault-free row beside: how each degrades."""
+    from lamarl.cli.common import swarm_fields
+    from lamarl.evaluate import PROTOCOLS
+    from lamarl.experiments.robustness import fault_grid, resolve_for_setting, run_robustness
+
+    set_threads("cpu", threads)
+    grid = fault_grid(steps)
+    if list_faults:
+        for label, fault in grid.items():
+            typer.echo(f"{label}: {fault.describe()}")
+        return
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
+    if faults is not None:
+        wanted = _names(faults, "--faults")
+        unknown = [f for f in wanted if f not in grid]
+        if unknown:
+            raise ConfigError(f"unknown fault {unknown[0]!r}; choose from: {', '.join(grid)}")
+        grid = {"none": grid["none"], **{f: grid[f] for f in wanted}}
+    names = _shapes(shapes)
+    method_list = _names(methods, "--methods")
+    directory = out or default_run_dir("assembly", "robustness", seed)
+    check_output(directory, "-o/--out", directory=True)
+    resolved = resolve_for_setting(method_list, names, swarm_fields(setting, None, None, None))
+    command = (
+        f"lamarl experiment robustness --methods {','.join(method_list)} --setting {setting} --shapes {','.join(shapes)} "
+        f"--protocol {protocol} --steps {steps} --seed {seed}" + (f" --faults '{faults}'" if faults else "")
+    )
+    total = len(grid) * len(method_list)
+    done = []
+
+    def progress(label: str, method: str, kept: bool) -> None:
+        done.append(1)
+        stderr.print(
+            f"[{len(done)}/{total}] {label}: {method}{' (kept)' if kept else ''}", markup=False, highlight=False
+        )
+
+    doc = run_robustness(
+        resolved, names, directory, faults=grid, protocol=protocol, steps=steps, seed=seed, command=command,
+        progress=progress,
+    )  # fmt: skip
+    if json_out:
+        emit_json({**doc, "out": str(directory)})
+        return
+    stderr.print(f"wrote {directory}/robustness.md, robustness.json, robustness.png", markup=False)
+
+
 @experiment_app.command("compare")
 def compare_methods(
     methods: str = typer.Option(
