@@ -62,7 +62,9 @@ def tiny(name: str, args: list[str]) -> list[str]:
             i = out.index("--episodes")
             out = out[:i] + out[i + 2 :]
         out += TINY_TRAIN
-    if name in ("eval", "simulate", "demo", "experiment compare") and "--steps" not in out:
+    if name in ("eval", "simulate", "demo", "experiment compare", "deploy rehearse", "experiment robustness") and (
+        "--steps" not in out
+    ):
         out += ["--steps", "3"]
     return out
 
