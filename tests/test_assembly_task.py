@@ -575,3 +575,15 @@ def test_an_observation_of_a_differentiable_state_keeps_its_gradient():
     task.pos = task.pos.clone().requires_grad_(True)
     obs = task._build_observation()
     assert obs.requires_grad and torch.equal(obs.detach(), task._observation_torch().detach())
+
+
+def test_a_line_start_is_the_real_robots_start_at_rest_and_apart():
+    cfg = AssemblyConfig(init_mode="line", shapes=("R",)).with_swarm(n_robots=8, r_avoid=0.25, r_sense=0.9)
+    task = AssemblyTask(cfg, n_envs=3)
+    task.reset(seed=2)
+    pos = task.pos
+    assert bool((task.vel == 0).all()) and bool((pos[..., 1] == pos[..., :1, 1]).all())  # one horizontal line
+    gaps = pos[..., 1:, 0] - pos[..., :-1, 0]
+    assert torch.allclose(gaps, torch.full_like(gaps, 2.4 * cfg.r_avoid), atol=1e-5)
+    assert int(task.perception.n_collision_pairs.sum()) == 0
+    assert bool((pos.abs() <= cfg.physics.arena_half).all())

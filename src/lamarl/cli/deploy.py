@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import Path
+from typing import get_args
 
 import typer
 from rich.console import Console
@@ -29,6 +30,7 @@ from lamarl.cli.common import (
     stderr,
 )
 from lamarl.errors import ConfigError
+from lamarl.tasks.assembly import InitMode
 
 deploy_app = typer.Typer(
     help="Deployment: rehearse an exported policy in the simulator the way robots run it.", no_args_is_help=True
@@ -53,6 +55,11 @@ def rehearse(
         None,
         "--setting",
         help="simulation | real-robots: must be the policy's own (its robots build observations with its radii)",
+    ),
+    start: str | None = typer.Option(
+        None,
+        "--start",
+        help="mixed | arena | cluster | line (the paper's real robots start in a line; default: the policy's)",
     ),
     compare: bool = typer.Option(
         False, "--compare", help="also run the batched evaluation of the same file and seed, and say where the two part"
@@ -99,6 +106,10 @@ def rehearse(
     if robots is not None:
         cfg = cfg.with_swarm(n_robots=robots)
     cfg = cfg.model_copy(update={"max_steps": None})
+    if start is not None:
+        if start not in get_args(InitMode):
+            raise ConfigError(f"--start must be one of {', '.join(get_args(InitMode))}, got {start!r}")
+        cfg = cfg.model_copy(update={"init_mode": start})
     cfg.check_shapes(names)
     if dead_robots > cfg.n_robots:
         raise ConfigError(f"--dead-robots {dead_robots} but the swarm has {cfg.n_robots} robots")

@@ -37,7 +37,9 @@ Starting State (``reset``):
     a random shape of ``shapes`` per environment, rotated by U(-pi, pi) and shifted by up to
     ``offset_range`` (less when the shape would leave the arena); robots uniform over the arena or in a
     2 m square around a random point (each with probability 1/2, ``init_mode="mixed"``), velocities
-    U(-init_speed, init_speed) per component (docs/authors_code.md#reset).
+    U(-init_speed, init_speed) per component (docs/authors_code.md#reset). ``init_mode="line"`` is the start of
+    the paper's real-robot experiment: the robots at rest on a horizontal line through a random point, 2.4
+    r_avoid apart.
 
 Episode End:
     never terminated; truncated after ``max_steps`` steps.
@@ -80,7 +82,7 @@ from lamarl.tasks.sensing import (
 ObsLayout = Literal["paper", "official"]
 #: how cells are sensed (AssemblyTask's ``sensing``)
 SENSING = ("auto", "grid", "dense", "kernel", "grid-kernel")
-InitMode = Literal["mixed", "arena", "cluster"]
+InitMode = Literal["mixed", "arena", "cluster", "line"]
 
 
 #: the default swarm, whose density every other swarm keeps unless sizes are given: 30 robots at
@@ -511,8 +513,17 @@ class AssemblyTask:
             use_arena = torch.zeros(n, 1, 1, dtype=torch.bool, device=self.device)
         else:
             use_arena = self._uniform((n, 1, 1), 0.0, 1.0) < 0.5
-        self.pos[idx] = torch.where(use_arena, arena, cluster)
-        self.vel[idx] = self._uniform((n, N, 2), -cfg.init_speed, cfg.init_speed)
+        if cfg.init_mode == "line":
+            spacing = 2.4 * cfg.r_avoid
+            along = (torch.arange(N, device=self.device, dtype=torch.float32) - (N - 1) / 2) * spacing
+            room = max(inner - (N - 1) / 2 * spacing, 0.0)
+            x = along.unsqueeze(0) + self._uniform((n, 1), -room, room)
+            y = self._uniform((n, 1), -reach, reach).expand(n, N)
+            self.pos[idx] = torch.stack([x, y], -1).clamp(-inner, inner)
+            self.vel[idx] = 0.0
+        else:
+            self.pos[idx] = torch.where(use_arena, arena, cluster)
+            self.vel[idx] = self._uniform((n, N, 2), -cfg.init_speed, cfg.init_speed)
         self.elapsed[idx] = 0
         self._refresh(env_index)
         return self.observation(), self._info()
