@@ -105,7 +105,7 @@ def test_demo_writes_its_run_directory(tmp_path):
     result = runner.invoke(app, ["demo", "--out", str(out), "--steps", "5", "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
-    assert "meanshift" in doc["methods"] and len(doc["methods"]["meanshift"]) == 6
+    assert set(doc["methods"]) == {"meanshift", "lamarl", "generated"} and len(doc["methods"]["meanshift"]) == 6
     for name in ("metrics.md", "metrics.json", "meanshift_trajectories.png", "meanshift.gif"):
         assert (out / name).is_file()
     assert "lamarl demo" in (out / "metrics.md").read_text()

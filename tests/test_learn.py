@@ -794,6 +794,25 @@ def test_shipped_policy_quality_floor(name, meanshift_rlt):
     assert avg.collisions_per_step <= 4.0  # entry included (Mean-shift: ~1)
 
 
+def test_shipped_generated_policy_is_collision_free_once_assembled(meanshift_rlt):
+    """The shipped policy whose functions no person wrote (reflection's best round): on R, L, T it collides once
+    assembled less than one pair in five steps, and covers at least 0.75 of Mean-shift (measured here: 0.83,
+    0.006 pairs per step once assembled on the 27 shapes)."""
+    import lamarl
+    from lamarl.evaluate import average_row
+    from lamarl.functions.bundle import load_bundle
+
+    policy = lamarl.load_policy("shipped-generated")
+    assert policy.header["functions"].endswith("round-2/bundle") and policy.header["method"] == "lamarl"
+    assert load_bundle("frontier-batched-1-r2").meta.provenance["author"] == "llm"
+    results, _ = lamarl.evaluate_shapes(
+        lambda task: policy, ["R", "L", "T"], policy.task_config, steps=300, seed=0, n_envs=2
+    )
+    avg = average_row(results)
+    assert avg.m1_mean >= 0.75 * meanshift_rlt.m1_mean
+    assert avg.collisions_per_step_last_100 <= 0.2
+
+
 @pytest.mark.parametrize("name", ["shipped-mdr", "shipped-airl"])
 def test_shipped_baselines_load_with_their_training_settings(name):
     """Table I's trained baselines ship beside LAMARL: each knows its method and runs in its task."""

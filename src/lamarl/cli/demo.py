@@ -1,4 +1,4 @@
-"""``lamarl demo``: the newcomer's main job, Mean-shift and the shipped policy spelling L-A-M-A-R-L."""
+"""``lamarl demo``: the newcomer's main job, Mean-shift and the shipped policies spelling L-A-M-A-R-L."""
 
 from __future__ import annotations
 
@@ -14,7 +14,11 @@ from lamarl.runs import default_run_dir
 from lamarl.tables import results_markdown
 
 #: the methods' names in the figure
-LABELS = {"meanshift": "Mean-shift", "lamarl": "LAMARL (shipped policy)"}
+LABELS = {
+    "meanshift": "Mean-shift",
+    "lamarl": "LAMARL: paper",  # shipped: the paper's functions
+    "generated": "LAMARL: generated",  # shipped-generated: functions no person wrote
+}
 
 
 def demo(
@@ -27,11 +31,12 @@ def demo(
     size: int = typer.Option(480, "--size", min=64, help="animation width and height in pixels"),
     json_out: bool = JsonOpt,
 ) -> None:
-    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift and the shipped LAMARL
-    policy assemble the letters L-A-M-A-R-L in turn; writes trajectories.png (a row per method, the
-    paper's Fig. 5), a trajectory PNG and GIF per method and a metrics table into a run directory."""
+    """The newcomer's main job: no arguments, no API key, no GPU. Mean-shift, the shipped LAMARL policy and
+    the policy trained on functions no person wrote (shipped-generated) assemble the letters L-A-M-A-R-L in
+    turn; writes trajectories.png (a row per method, the paper's Fig. 5), a trajectory PNG and GIF per method
+    and a metrics table into a run directory."""
     from lamarl.evaluate import evaluate_sequence
-    from lamarl.learn.policy_file import SHIPPED_POLICY
+    from lamarl.learn.policy_file import SHIPPED, SHIPPED_POLICY
     from lamarl.methods import resolve
     from lamarl.provenance import machine
     from lamarl.viz import assembly_title, plot_assembly_grid, require_video_writer, trajectory_row, write_media
@@ -48,6 +53,8 @@ def demo(
         methods["lamarl"] = resolve("shipped")
     else:
         stderr.print("[demo] no shipped policy in this installation; showing Mean-shift only")
+    if SHIPPED["shipped-generated"].is_file():
+        methods["generated"] = resolve("shipped-generated")
     command = f"lamarl demo --seed {seed} --steps {steps}"
     doc = {"command": command, "run_dir": str(directory), "shapes": shapes, "methods": {}, "media": []}
     report = [f"Produced by `{command}` on {machine()} (30 robots, {steps} steps per shape, shapes in sequence).\n"]

@@ -37,7 +37,8 @@ from lamarl.methods import CONTROLLERS, choices
 def evaluate(
     policy: str | None = typer.Argument(
         None,
-        help="run directory, policy file, or a shipped policy: shipped, shipped-authors, shipped-mdr, shipped-airl",
+        help="run directory, policy file, or a shipped policy: shipped, shipped-authors, shipped-mdr, shipped-airl, "
+        "shipped-real-robots, shipped-generated",
     ),
     controller: str | None = typer.Option(
         None, "--controller", help=f"evaluate a controller instead: {choices(CONTROLLERS)}"

@@ -27,6 +27,9 @@ SHIPPED = {
     "shipped-mdr": POLICY_DIR / "mdr.pt",  # Table I's MDR: the authors' manual reward, no prior
     "shipped-airl": POLICY_DIR / "airl.pt",  # Table I's AIRL: reward recovered from Mean-shift demonstrations
     "shipped-real-robots": POLICY_DIR / "real_robots.pt",  # the paper's real robots (--setting real-robots)
+    # LAMARL with functions no person wrote: the best round of reflection from frontier-batched-1 (round 2, the
+    # bundle frontier-batched-1-r2; docs/reflection.md)
+    "shipped-generated": POLICY_DIR / "generated.pt",
 }
 
 
