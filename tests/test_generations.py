@@ -46,7 +46,7 @@ def test_recorded_reflection_round_replays_into_its_revision(tmp_path):
     from lamarl.llm.tasks import ASSEMBLY
 
     record = Path(__file__).resolve().parents[1] / "docs" / "reflection" / "fb1"
-    cfg = ReflectConfig.model_validate(json.loads((record / "reflect.json").read_text())["config"])
+    cfg = ReflectConfig.model_validate({"feedback": 1, **json.loads((record / "reflect.json").read_text())["config"]})
     doc = json.loads((record / "round-0" / "eval.json").read_text())
     history = [{"round": 0, "score": doc["score"], "validation": doc["validation"]}]
     text = feedback(0, doc, json.loads((record / "reference.json").read_text()), history, cfg)

@@ -147,3 +147,27 @@ def test_a_reflection_directory_refuses_other_settings(tmp_path):
     args = ["reflect", "paper", "-o", str(out), "--model", "m", "--base-url", "http://127.0.0.1:9/v1", *TINY]
     with pytest.raises(ConfigError, match="holds another reflection"):
         CliRunner().invoke(app, args, catch_exceptions=False)
+
+
+def test_feedback_2_states_the_metric_distance_beside_the_functions_and_old_runs_resume_with_1(tmp_path):
+    """The gap the model found in the first real run: under a safety margin the functions' r_avoid is not the
+    metric's. Version 2 of the feedback says both; a run recorded before it resumes (and replays) with 1."""
+    from pathlib import Path
+
+    from lamarl.experiments.reflect import ReflectConfig, feedback, open_reflection
+
+    record = Path(__file__).resolve().parents[1] / "docs" / "reflection" / "fb1"
+    doc = json.loads((record / "round-2" / "eval.json").read_text())
+    doc["training"].update(r_avoid=0.1, function_r_avoid=0.13, reward_r_avoid=None)
+    reference = json.loads((record / "reference.json").read_text())
+    history = [{"round": 2, "score": 0.37, "validation": doc["validation"]}]
+    new = feedback(2, doc, reference, history, ReflectConfig(feedback=2))
+    old = feedback(2, doc, reference, history, ReflectConfig(feedback=1))
+    assert "closer than 2 x 0.1 m = 0.2 m" in new and "r_avoid = 0.13 m (1.30 times the metric's" in new
+    assert "Distances:" not in old and new.replace(new.splitlines()[2] + "\n", "") == old
+    saved = json.loads((record / "reflect.json").read_text())
+    (tmp_path / "reflect.json").write_text(json.dumps(saved))
+    resumed = open_reflection(tmp_path, ReflectConfig.model_validate(saved["config"]), Path(saved["start"]))
+    assert resumed.feedback == 1
+    with pytest.raises(ConfigError, match="holds another reflection"):
+        open_reflection(tmp_path, ReflectConfig.model_validate({**saved["config"], "feedback": 2}), Path("x"))

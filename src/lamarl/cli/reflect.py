@@ -104,7 +104,7 @@ def reflect(
     meta = read_meta(start)
     check_reflection(cfg, start, trained)
     check_llm_options(base_url, out, cache_dir, answer_dir)
-    open_reflection(out, cfg, start)  # before the client writes its log there
+    cfg = open_reflection(out, cfg, start)  # before the client writes its log there
     definition = get_task(meta.task)
     options = GenerationOptions(
         mode=meta.mode, temperature=temperature, max_tokens=max_tokens, max_seconds=llm_max_seconds

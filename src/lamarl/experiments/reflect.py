@@ -59,6 +59,13 @@ class ReflectConfig(BaseModel):
     train: dict = Field(default_factory=dict, description="TrainConfig fields on top of the preset, every round")
     max_episodes: int | None = Field(None, ge=1, description="budget: training episodes over all rounds and seeds")
     max_seconds: float | None = Field(None, gt=0, description="budget: wall-clock seconds of this invocation")
+    feedback: int = Field(
+        2,
+        ge=1,
+        le=2,
+        description="feedback message version: 2 states the metric's collision distance beside the functions' "
+        "r_avoid; 1 (runs recorded before it) does not",
+    )
 
 
 # ---------------------------------------------------------------------------------------------- measuring
@@ -144,6 +151,9 @@ def evaluate_round(round_dir: Path, cfg: ReflectConfig, run_dirs: list[Path]) ->
         "eval_shapes": run_cfg["eval_shapes"],
         "n_robots": run_cfg["task"]["n_robots"],
         "dt": run_cfg["task"]["physics"]["dt"],
+        "r_avoid": run_cfg["task"]["r_avoid"],
+        "function_r_avoid": run_cfg["task"].get("function_r_avoid") or run_cfg["task"]["r_avoid"],
+        "reward_r_avoid": run_cfg["task"].get("reward_r_avoid"),
     }
     config = None
     for run in run_dirs:
@@ -252,6 +262,8 @@ def feedback(round_index: int, doc: dict, reference: dict, history: list[dict], 
         "shape. Colliding pairs by place: entry (a robot of the pair outside the shape), edge (on the shape's "
         "outermost ring of cells), interior.",
     ]
+    if cfg.feedback >= 2 and "r_avoid" in setup:
+        lines.append(_distances(setup))
     seeds = doc["seeds"]
     for name, s in seeds.items():
         for protocol in PROTOCOLS:
@@ -324,6 +336,22 @@ def feedback(round_index: int, doc: dict, reference: dict, history: list[dict], 
     return "\n".join(lines) + "\n"
 
 
+def _distances(setup: dict) -> str:
+    """The two collision distances of a round, which differ under a safety margin: the metric's and the functions'."""
+    metric, functions = setup["r_avoid"], setup["function_r_avoid"]
+    reward = setup.get("reward_r_avoid") or functions
+    text = (
+        f"Distances: the metrics count a collision when two robots are closer than 2 x {metric:g} m = "
+        f"{2 * metric:g} m (and M1 counts a cell as covered within {metric:g} m of a robot). The functions are "
+        f"given r_avoid = {functions:g} m"
+    )
+    if functions != metric:
+        text += f" ({functions / metric:.2f} times the metric's: a safety margin)"
+    if reward != functions:
+        text += f"; the reward is given r_avoid = {reward:g} m"
+    return text + "."
+
+
 # ---------------------------------------------------------------------------------------------- the loop
 def _write_json(path: Path, doc: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
@@ -349,23 +377,30 @@ def check_reflection(cfg: ReflectConfig, start: Path, trained=()) -> None:
             raise ConfigError(f"--trained {str(run)!r}: not a finished training run (no policy.pt)")
 
 
-def open_reflection(out: Path, cfg: ReflectConfig, start: Path) -> None:
-    """Create the output directory, or check that it holds this reflection (then it resumes)."""
+def open_reflection(out: Path, cfg: ReflectConfig, start: Path) -> ReflectConfig:
+    """Create the output directory, or check that it holds this reflection (then it resumes). Returns the
+    reflection's settings: a resumed run keeps the feedback version it was recorded with (1 for runs recorded
+    before version 2), unless ``cfg`` sets one explicitly."""
     meta = out / "reflect.json"
     doc = {"config": cfg.model_dump(mode="json"), "start": str(start)}
     if meta.is_file():
         on_disk = json.loads(meta.read_text())
-        if on_disk.get("config") != doc["config"]:
+        saved = {"feedback": 1, **on_disk.get("config", {})}
+        wanted = dict(doc["config"])
+        if "feedback" not in cfg.model_fields_set:
+            wanted["feedback"] = saved["feedback"]
+        if saved != wanted:
             raise ConfigError(
                 f"{out} holds another reflection ({on_disk.get('config')}); rerun it with the same settings to "
                 "resume, or choose another -o"
             )
-        return
+        return ReflectConfig.model_validate(saved)
     check_output(out, "-o/--out", directory=True)
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out} exists and holds no reflection; choose another -o")
     out.mkdir(parents=True, exist_ok=True)
     _write_json(meta, doc)
+    return cfg
 
 
 def _train_fields(cfg: ReflectConfig, bundle: Path, seed: int) -> dict:
@@ -399,7 +434,7 @@ def run_reflection(
     if meta.task != task_definition.name:
         raise ConfigError(f"{start_dir} is a bundle for task {meta.task!r}, not {task_definition.name!r}")
     check_reflection(cfg, start_dir, trained)
-    open_reflection(out, cfg, start_dir)
+    cfg = open_reflection(out, cfg, start_dir)
     first = out / "round-0" / "bundle"
     if not (first / "bundle.json").is_file():
         first.parent.mkdir(parents=True, exist_ok=True)
