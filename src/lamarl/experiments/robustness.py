@@ -172,18 +172,17 @@ def draw_robustness(doc: dict, path: Path) -> Path:
     fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True)
     width = 0.8 / len(methods)
     x = np.arange(len(labels))
-    for k, (ax, (name, key, _)) in enumerate(zip(axes, KEYS)):
+    for ax, (name, key, _) in zip(axes, KEYS):
         for j, m in enumerate(methods):
             values = [doc["results"].get(label, {}).get(m, {}).get(key, np.nan) for label in labels]
             ax.bar(x + (j - (len(methods) - 1) / 2) * width, values, width, label=m)
         ax.set_ylabel(name + (" (per step)" if "pairs" in name else ""))
         ax.grid(axis="y", alpha=0.3)
-        if k == 0:
-            ax.legend(loc="lower left", fontsize=8)
     axes[-1].set_xticks(x, labels, rotation=35, ha="right", fontsize=8)
     s = doc["settings"]
     fig.suptitle(f"under faults: {s['protocol']}, {len(s['shapes'])} shapes, {s['steps']} steps each, seed {s['seed']}")
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="upper right", fontsize=8, ncols=len(methods))
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
