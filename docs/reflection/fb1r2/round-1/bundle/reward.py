@@ -1,0 +1,98 @@
+def _norm(vec, eps=1e-9):
+    return np.maximum(np.linalg.norm(vec, axis=-1, keepdims=True), eps)
+
+def _limit(vec, max_norm=1.0):
+    n = _norm(vec)
+    return vec * np.minimum(1.0, max_norm / n)
+
+def _box(vec):
+    m = np.maximum(np.abs(vec).max(axis=-1, keepdims=True), 1.0)
+    return np.clip(vec / m, -1.0, 1.0)
+
+def _cell_side():
+    """l_cell as a scalar, or as [E, 1] in batched mode (broadcasts against [E, N])."""
+    l = np.asarray(l_cell, dtype=float)
+    if l.ndim == 0:
+        return float(l)
+    return l.reshape(-1, 1)
+
+def _cell_side3():
+    """l_cell as a scalar, or as [E, 1, 1] in batched mode (broadcasts against [E, N, 1])."""
+    l = np.asarray(l_cell, dtype=float)
+    if l.ndim == 0:
+        return float(l)
+    return l.reshape(-1, 1, 1)
+
+def _spacing():
+    """(hard distance, repulsion onset) in metres.
+    The metric collides at 2 * r_avoid / 1.3 (~1.54 r_avoid). The former onset (2.4 r_avoid, ~0.31 m)
+    kept the swarm too wide to fit 30 robots inside the shapes: robots stayed outside and M1 stalled
+    at ~0.41 (the trained actor, packing denser, got more). Onset 1.85 r_avoid gives ~0.23 m spacing,
+    at which the free cells between robots vanish (hex hole radius d / sqrt(3) ~ r_avoid)."""
+    ra = max(float(r_avoid), 1e-9)
+    return 1.6 * ra, 1.85 * ra
+
+def _free_cells():
+    cells, cmask = get_unoccupied_cells_position()
+    return np.asarray(cells, dtype=float), np.asarray(cmask, dtype=bool)
+
+def _unoccupied_stats(p, cells, cmask):
+    """Centroid [E, N, 2], count [E, N], mean distance [E, N] of the sensed free cells and
+    the nearest free cell [E, N, 2] (the robot's own position where none)."""
+    cnt = cmask.sum(axis=-1)
+    s = (cells * cmask[..., None]).sum(axis=2)
+    has = cnt > 0
+    centroid = np.where(has[..., None], s / np.maximum(cnt, 1)[..., None], p)
+    d = np.linalg.norm(cells - p[:, :, None, :], axis=-1)
+    mean_d = np.where(has, (d * cmask).sum(axis=-1) / np.maximum(cnt, 1), 0.0)
+    d_m = np.where(cmask, d, np.inf)
+    idx = np.argmin(d_m, axis=-1)
+    idx4 = np.repeat(idx[..., None, None], 2, axis=-1)
+    nearest = np.take_along_axis(cells, idx4, axis=2)[:, :, 0, :]
+    nearest = np.where(has[..., None], nearest, p)
+    return centroid, cnt, mean_d, nearest
+
+def _neighbour_geometry(p):
+    nbr_p, nbr_v, nmask = get_neighbor_position_and_velocity()
+    nbr_p = np.asarray(nbr_p, dtype=float)
+    nbr_v = np.asarray(nbr_v, dtype=float)
+    nmask = np.asarray(nmask, dtype=bool)
+    diff = p[:, :, None, :] - nbr_p
+    dist = _norm(diff)
+    unit = diff / dist
+    return nbr_v, nmask, dist, unit
+
+def reward_conditions():
+    p, _ = get_robot_position_and_velocity()
+    p = np.asarray(p, dtype=float)
+
+    # Sub-goal 1: inside the target region.
+    inside = np.asarray(is_within_target_region(), dtype=bool)
+
+    # Sub-goal 2: no collision at the policy's hard distance (1.6 r_avoid, just above the metric's
+    # 0.2 m). The 2 r_avoid test held only 55 % for the trained swarm although it had no metric
+    # collisions once assembled: it penalised the dense packing that coverage needs.
+    _, nmask, dist, _ = _neighbour_geometry(p)
+    d_safe, _ = _spacing()
+    collide = np.any(nmask & (dist[..., 0] < d_safe), axis=-1)
+
+    # Sub-goal 3: at the interior of the sensed unoccupied cells (kept).
+    cells, cmask = _free_cells()
+    centroid, c_cnt, mean_d, _ = _unoccupied_stats(p, cells, cmask)
+    off = np.linalg.norm(centroid - p, axis=-1)
+    thr = np.maximum(_cell_side(), 0.45 * mean_d)
+    interior = (c_cnt == 0) | (off < thr)
+
+    return {
+        "within_target_region": inside,
+        "no_collision": ~collide,
+        "at_unoccupied_interior": interior,
+    }
+
+def compute_reward():
+    conds = reward_conditions()
+    ok = None
+    for c in conds.values():
+        c = np.asarray(c, dtype=bool)
+        ok = c if ok is None else (ok & c)
+    return ok.astype(np.float32)
