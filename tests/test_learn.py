@@ -127,6 +127,26 @@ def test_training_is_deterministic(tmp_path):
         assert (tmp_path / "a" / name).is_file()
 
 
+def test_training_under_faults_is_seeded_and_sees_the_swarm_as_sensed(tmp_path):
+    """Domain randomisation (--set faults=...): the same seed gives the same run, the faults change what the
+    learner sees, and the buffer holds the sensed observations while the reward reads the true swarm."""
+    faults = {"position_noise": 0.05, "message_drop": 0.3, "control_period": 2, "dead_robots": 1}
+    a = Trainer(tiny(seed=7, faults=faults), tmp_path / "a").run()
+    b = Trainer(tiny(seed=7, faults=faults), tmp_path / "b").run()
+    Trainer(tiny(seed=7), tmp_path / "plain").run()
+    assert a["final_eval"] == b["final_eval"] and a["episodes_done"] == 4
+    strip = lambda rows: [{k: v for k, v in r.items() if "second" not in k and "per_s" not in k} for r in rows]
+    assert strip(read_csv(tmp_path / "a" / "progress.csv")) == strip(read_csv(tmp_path / "b" / "progress.csv"))
+    assert strip(read_csv(tmp_path / "a" / "progress.csv")) != strip(read_csv(tmp_path / "plain" / "progress.csv"))
+    noisy = Trainer(tiny(seed=7, faults={"position_noise": 0.05}), tmp_path / "c")
+    clean = Trainer(tiny(seed=7), tmp_path / "d")
+    noisy.rollout(), clean.rollout()
+    first = noisy.task.n_envs * noisy.task.config.n_robots  # the first step's rows: the same start in both
+    off = noisy.buffer.obs[:first, :2] - clean.buffer.obs[:first, :2]  # each robot's own sensed position
+    assert 0.035 < float(off.std()) < 0.065
+    assert TrainConfig().faults.any is False
+
+
 def test_action_scale_bounds_exploration_and_the_policy_file(tmp_path):
     """A smaller actor range (a study factor) holds for the explored actions, the buffer and the saved
     policy; a range beyond the task's force is refused."""

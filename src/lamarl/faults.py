@@ -84,12 +84,22 @@ class Faults:
         self.seed = seed
 
     def __call__(self, controller: Callable) -> Callable:
-        return _FaultyController(self.config, self.seed, controller)
+        injector = FaultInjector(self.config, self.seed)
+
+        def run(task: AssemblyTask) -> torch.Tensor:
+            sensed = injector.sense(task)
+            return injector.actuate(controller(sensed) if injector.controls_now else None, task)
+
+        return run
 
 
-class _FaultyController:
-    def __init__(self, config: FaultConfig, seed: int, controller: Callable) -> None:
-        self.config, self.controller = config, controller
+class FaultInjector:
+    """The faults of one rollout as two calls per step, for a loop that is not a controller (training under
+    faults): ``sense(task)`` gives the swarm as sensed (call it once per step, before acting), and
+    ``actuate(command, task)`` the force the actuators apply (once per step, after ``sense``)."""
+
+    def __init__(self, config: FaultConfig, seed: int = 0) -> None:
+        self.config = config
         self.seed = seed
         self.task: AssemblyTask | None = None
         self.sensed: SensedTask | None = None
@@ -98,11 +108,12 @@ class _FaultyController:
         self.held: torch.Tensor | None = None
         self.steps = 0
         self.dead: torch.Tensor | None = None
+        self._sensed_now: AssemblyTask | None = None
 
     def _bind(self, task: AssemblyTask) -> None:
         if self.task is not None:
             if task is not self.task:
-                raise RuntimeError("a fault wrapper serves one task: make one per rollout")
+                raise RuntimeError("a fault injector serves one task: make one per rollout")
             return
         self.task = task
         self.generator = torch.Generator(device=task.device)
@@ -118,13 +129,25 @@ class _FaultyController:
             chosen = keys.argsort(-1)[:, : cfg.dead_robots]
             self.dead = torch.zeros_like(keys, dtype=torch.bool).scatter_(1, chosen, True)
 
-    def __call__(self, task: AssemblyTask) -> torch.Tensor:
+    def sense(self, task: AssemblyTask) -> AssemblyTask:
+        """The swarm as the robots sense it now: the task itself when nothing corrupts sensing."""
         self._bind(task)
-        cfg = self.config
-        if self.dead is not None and self.steps >= cfg.dead_after:
+        if self.dead is not None and self.steps >= self.config.dead_after:
             task.immobile = self.dead
-        if self.held is None or self.steps % cfg.control_period == 0:
-            self.held = self.controller(self._sense(task))
+        return self._sense(task)
+
+    @property
+    def controls_now(self) -> bool:
+        """Whether this step is a control step (the controller runs; between them its force is held)."""
+        return self.held is None or self.steps % self.config.control_period == 0
+
+    def actuate(self, command: torch.Tensor | None, task: AssemblyTask) -> torch.Tensor:
+        """The force applied this step, given the controller's ``command`` (read at control steps only: None
+        between them)."""
+        if self.controls_now:
+            if command is None:
+                raise ValueError("a control step needs the controller's command")
+            self.held = command
         self.commands.append(self.held)
         applied = self.commands[0] if len(self.commands) == self.commands.maxlen else torch.zeros_like(self.held)
         if task.immobile is not None:

@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
 
 from lamarl.errors import ConfigError
+from lamarl.faults import FaultConfig
 from lamarl.methods import TRAINABLE, trainable_method
 from lamarl.shapes import LETTERS
 from lamarl.tasks.assembly import AssemblyConfig
@@ -215,6 +216,12 @@ class TrainConfig(BaseModel):
     )
     checkpoint_every: int = Field(50, ge=1, description="checkpoint every this many episodes")
     task: AssemblyConfig | None = Field(None, description="the task; unset: the 26 letters, episode_length steps")
+    faults: FaultConfig = Field(
+        default_factory=FaultConfig,
+        description="domain randomisation: train under these faults of real robots (lamarl.faults; the actor, the "
+        "prior and the buffer see the swarm as sensed, the reward the true one; the periodic evaluations run "
+        "without faults), e.g. --set 'faults={\"message_drop\": 0.3}'",
+    )
     experts: str | None = Field(None, description="AIRL: expert directory ('lamarl experts collect')")
     disc_hidden: int = setting(180, "AIRL discriminator: units per hidden layer", paper=180, authors=180, ge=1)
     disc_layers: int = setting(4, "AIRL discriminator: hidden layers of g and h", paper=4, authors=4, ge=1)
@@ -254,6 +261,10 @@ class TrainConfig(BaseModel):
             raise ConfigError(f"method {self.method!r} needs alpha > 0 (use --method no-prior for alpha = 0)")
         if self.task is None:
             self.task = AssemblyConfig(obs_layout=self.obs_layout, shapes=LETTERS, max_steps=self.episode_length)
+        if self.faults.dead_robots > self.task.n_robots:
+            raise ConfigError(
+                f"faults.dead_robots {self.faults.dead_robots} but the swarm has {self.task.n_robots} robots"
+            )
         update = {"obs_layout": self.obs_layout, "max_steps": self.episode_length}
         if self.function_margin is not None and self.task.function_r_avoid is None:  # scales with any r_avoid
             update["function_r_avoid"] = _scaled(self.function_margin, self.task.r_avoid)

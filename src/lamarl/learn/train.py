@@ -30,6 +30,7 @@ import torch
 
 from lamarl.device import resolve_device
 from lamarl.errors import ConfigError, LamarlError
+from lamarl.faults import FaultInjector
 from lamarl.learn.airl import gaussian_log_pi, uniform_log_pi
 from lamarl.learn.buffer import ReplayBuffer
 from lamarl.learn.checkpoints import Checkpointer
@@ -278,13 +279,26 @@ class Trainer:
         E, N = task.n_envs, task.config.n_robots
         total_reward = 0.0
         held = dict.fromkeys(self.conditions, 0.0)
+        injector = None
+        if cfg.faults.any:  # domain randomisation: a fresh draw of the faults every episode
+            task.immobile = None
+            injector = FaultInjector(cfg.faults, seed=cfg.seed * 1_000_003 + self.episode)
+            sensed = injector.sense(task)
+            obs = sensed.observation()
         for step in range(cfg.episode_length):
             t0 = time.perf_counter()
-            prior = self.bundle.prior_action(task) if cfg.alpha > 0 else torch.zeros(E, N, 2, device=task.device)
+            seen = task if injector is None else sensed
+            prior = self.bundle.prior_action(seen) if cfg.alpha > 0 else torch.zeros(E, N, 2, device=task.device)
             t1 = time.perf_counter()
             act, log_pi = self._explore(obs, sigma)
             t2 = time.perf_counter()
-            next_obs, _, _, _, _ = task.step(act)
+            if injector is None:
+                next_obs, _, _, _, _ = task.step(act)
+            else:  # the transition the robots experience: the command in force, and what they sense next
+                task.step(injector.actuate(act, task))
+                act = injector.held
+                sensed = injector.sense(task)
+                next_obs = sensed.observation()
             t3 = time.perf_counter()
             reward = self._guard("reward", self.bundle.reward(task))
             # the actor is pulled towards the prior only as far as it can reach (a prior may ask for more)
