@@ -198,3 +198,12 @@ def test_robustness_measures_every_method_under_every_fault_and_resumes(tmp_path
         run_robustness(resolved, ["T"], tmp_path, faults=grid, steps=30)
     with pytest.raises(ConfigError, match="trained for 30 robots"):
         resolve_for_setting(["shipped"], ["T"], swarm)
+
+
+def test_a_reset_brings_the_dead_robots_back():
+    task, _ = _run(FaultConfig(dead_robots=1), Recorder(), steps=3)
+    assert task.immobile is not None and bool(task.immobile.any())
+    task.reset(seed=1, env_index=[0])
+    assert not bool(task.immobile[0].any()) and bool(task.immobile[1].any())
+    task.reset(seed=1)
+    assert not bool(task.immobile.any())

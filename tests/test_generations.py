@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from lamarl.cli import app
-from lamarl.functions.bundle import BUNDLED_DIR, read_meta
+from lamarl.functions.bundle import BUNDLED_DIR, read_meta, resolve_bundle
 
 RECORDED = Path(__file__).resolve().parents[1] / "docs" / "generations"
 
@@ -35,9 +35,11 @@ def test_recorded_generation_replays_into_the_bundled_functions(name, tmp_path):
 
 
 @pytest.mark.slow
-def test_recorded_reflection_round_replays_into_its_revision(tmp_path):
-    """Round 0's measurements give the feedback that was sent, byte for byte, and the cached reply to it goes
-    through the checks into round 1's functions, byte for byte."""
+@pytest.mark.parametrize("k", [0, 1])
+def test_recorded_reflection_round_replays_into_its_revision(tmp_path, k):
+    """Round k's measurements give the feedback that was sent, byte for byte, and the cached reply to it goes
+    through the checks (and repairs) into round k+1's functions, byte for byte; round 2's are the bundled
+    frontier-batched-1-r2 (shipped-generated's functions)."""
     from lamarl.experiments.reflect import ReflectConfig, ReflectionChecker, feedback
     from lamarl.functions.bundle import read_sources
     from lamarl.llm.pipeline import FunctionGenerator, GenerationOptions
@@ -47,16 +49,18 @@ def test_recorded_reflection_round_replays_into_its_revision(tmp_path):
 
     record = Path(__file__).resolve().parents[1] / "docs" / "reflection" / "fb1"
     cfg = ReflectConfig.model_validate({"feedback": 1, **json.loads((record / "reflect.json").read_text())["config"]})
-    doc = json.loads((record / "round-0" / "eval.json").read_text())
-    history = [{"round": 0, "score": doc["score"], "validation": doc["validation"]}]
-    text = feedback(0, doc, json.loads((record / "reference.json").read_text()), history, cfg)
-    assert text == (record / "round-0" / "feedback.md").read_text()
+    docs = [json.loads((record / f"round-{i}" / "eval.json").read_text()) for i in range(k + 1)]
+    history = [{"round": i, "score": d["score"], "validation": d["validation"]} for i, d in enumerate(docs)]
+    text = feedback(k, docs[k], json.loads((record / "reference.json").read_text()), history, cfg)
+    assert text == (record / f"round-{k}" / "feedback.md").read_text()
     client = open_client("frontier-llm", tmp_path, replay=True, cache_dir=record / "llm" / "cache")
-    meta = read_meta(record / "round-0" / "bundle")
+    meta = read_meta(record / f"round-{k}" / "bundle")
     plan = FunctionPlan(basic_skills=meta.basic_skills, key_sub_goals=meta.key_sub_goals)
     options = GenerationOptions(mode=meta.mode, max_seconds=7000)
     generator = FunctionGenerator(client, ASSEMBLY, options, checker=ReflectionChecker())
-    result = generator.revise(tmp_path / "r1", read_sources(record / "round-0" / "bundle"), plan, text)
+    result = generator.revise(tmp_path / "next", read_sources(record / f"round-{k}" / "bundle"), plan, text)
     assert result.ok, result.failure
+    expected = [record / f"round-{k + 1}" / "bundle"] + ([resolve_bundle("frontier-batched-1-r2")] if k == 1 else [])
     for file in ("policy.py", "reward.py"):
-        assert (tmp_path / "r1" / file).read_bytes() == (record / "round-1" / "bundle" / file).read_bytes()
+        for directory in expected:
+            assert (tmp_path / "next" / file).read_bytes() == (directory / file).read_bytes()

@@ -108,7 +108,6 @@ class FaultInjector:
         self.held: torch.Tensor | None = None
         self.steps = 0
         self.dead: torch.Tensor | None = None
-        self._sensed_now: AssemblyTask | None = None
 
     def _bind(self, task: AssemblyTask) -> None:
         if self.task is not None:

@@ -281,7 +281,6 @@ class Trainer:
         held = dict.fromkeys(self.conditions, 0.0)
         injector = None
         if cfg.faults.any:  # domain randomisation: a fresh draw of the faults every episode
-            task.immobile = None
             injector = FaultInjector(cfg.faults, seed=cfg.seed * 1_000_003 + self.episode)
             sensed = injector.sense(task)
             obs = sensed.observation()

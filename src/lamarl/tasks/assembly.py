@@ -525,6 +525,9 @@ class AssemblyTask:
             self.pos[idx] = torch.where(use_arena, arena, cluster)
             self.vel[idx] = self._uniform((n, N, 2), -cfg.init_speed, cfg.init_speed)
         self.elapsed[idx] = 0
+        if self.immobile is not None:  # a reset env starts with every robot alive
+            self.immobile = self.immobile.clone()
+            self.immobile[idx] = False
         self._refresh(env_index)
         return self.observation(), self._info()
 
